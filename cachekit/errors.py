@@ -1,0 +1,119 @@
+"""Every error cachekit raises on purpose, in one hierarchy.
+
+Each error also inherits the built-in a caller would naturally catch (``FileNotFoundError`` for a
+missing cache, ``ValueError`` for bad input), so generic handlers keep working. The CLI turns any
+``CachekitError`` into one readable line and an exit code: ``exit_code`` says which (2 for unusable
+input, 1 for a check that ran and found a difference).
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BackwardCompatibilityError",
+    "CacheExistsError",
+    "CacheNotFoundError",
+    "CachekitError",
+    "ChecksumError",
+    "ConfigError",
+    "DatasetError",
+    "ForwardCompatibilityError",
+    "FormatVersionError",
+    "IncompleteCacheError",
+    "ManifestError",
+    "ResumeMismatchError",
+    "ShapeError",
+    "TeacherError",
+    "UnknownArrayError",
+]
+
+
+class CachekitError(Exception):
+    """Base of every error cachekit raises on purpose."""
+
+    exit_code: int = 2
+
+
+class CacheNotFoundError(CachekitError, FileNotFoundError):
+    """No cache (no Zarr group with a cachekit manifest) at the given location."""
+
+
+class CacheExistsError(CachekitError, FileExistsError):
+    """The output location already holds something and overwriting was not asked for."""
+
+
+class ManifestError(CachekitError, ValueError):
+    """The manifest is missing, unparseable or fails validation against the schema."""
+
+
+class FormatVersionError(ManifestError):
+    """The cache was written in a format version this cachekit cannot read."""
+
+
+class ForwardCompatibilityError(FormatVersionError):
+    """The cache is newer than this cachekit: upgrade cachekit to read it."""
+
+
+class BackwardCompatibilityError(FormatVersionError):
+    """The cache is older than the oldest format this cachekit reads: rebuild it."""
+
+
+class IncompleteCacheError(CachekitError, RuntimeError):
+    """The cache exists but its build has not finished (or was interrupted)."""
+
+
+class ResumeMismatchError(CachekitError, ValueError):
+    """``--resume`` was asked for an existing cache that was built with other settings."""
+
+
+class UnknownArrayError(CachekitError, KeyError):
+    """An array name that the cache does not hold."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0]) if self.args else ""
+
+
+class ShapeError(CachekitError, ValueError):
+    """Data whose shape or dtype does not match the array it is written to."""
+
+
+class DatasetError(CachekitError, ValueError):
+    """The source dataset is unusable: not LeRobot v3, missing keys, bad values, empty episodes."""
+
+
+class TeacherError(CachekitError, ValueError):
+    """The teacher cannot be loaded or does not fit the dataset."""
+
+
+class ConfigError(CachekitError, ValueError):
+    """Invalid configuration; the message lists every problem found, not just the first."""
+
+    def __init__(self, problems: list[str] | str):
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__("; ".join(self.problems))
+
+
+class ChecksumError(CachekitError, OSError):
+    """Stored bytes that do not match their recorded digest: corruption in storage or transit.
+
+    Carries the array, shard and row where the mismatch was found and both digests.
+    """
+
+    exit_code = 1
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        array: str | None = None,
+        shard: int | None = None,
+        row: int | None = None,
+        expected: str | None = None,
+        actual: str | None = None,
+    ):
+        self.array, self.shard, self.row = array, shard, row
+        self.expected, self.actual = expected, actual
+        where = ", ".join(
+            f"{k} {v}" for k, v in (("array", array), ("shard", shard), ("row", row)) if v is not None
+        )
+        detail = f" (expected {expected}, got {actual})" if expected is not None else ""
+        super().__init__(f"{message}{': ' + where if where else ''}{detail}")

@@ -1,0 +1,308 @@
+"""Reading a cache: whole shards, row ranges or arbitrary rows, verified on every read.
+
+    cache = CacheReader("cache.zarr")                       # or "s3://bucket/cache.zarr", "file:///..."
+    shard = cache.read_shard(0, ["teacher/hidden"])         # dict name -> numpy array
+    batch = cache.read_indices([5, 17, 3])                  # rows in the order asked
+    tensors = cache.read_indices([5, 17], torch=True)       # bf16 arrives as torch.bfloat16
+
+Integrity chain, checked lazily and once per object: the manifest matches its own digest and every
+array's zarr.json matches the digest the manifest recorded; a shard's row digests
+(``checksums/rows``) match the manifest's per-shard fingerprints; every row delivered matches its
+row digest. Any mismatch raises :class:`~cachekit.errors.ChecksumError` naming array, shard and row.
+A reader holds no global state: open one per process or DataLoader worker (it opens lazily and is
+cheap to pickle before first use).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import xxhash
+import zarr
+from pydantic import ValidationError
+
+from . import dtypes
+from .errors import (
+    BackwardCompatibilityError,
+    CacheNotFoundError,
+    ChecksumError,
+    ForwardCompatibilityError,
+    IncompleteCacheError,
+    ManifestError,
+    UnknownArrayError,
+)
+from .fingerprint import row_digests, shard_fingerprint
+from .schemas import FORMAT_VERSION, MIN_FORMAT_VERSION, ArraySpec, Manifest
+from .shardio import ShardLayout, chunk_present, decode_chunk, fast_layout, parse_index
+from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, MANIFEST_KEY, ObjectStore, open_store, read_root_attributes, shard_key
+
+__all__ = ["CacheReader", "parse_manifest"]
+
+
+def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
+    """Validate the root attributes' manifest: presence, format version, schema, self-digest."""
+    from .writer import manifest_digest
+
+    raw = attrs.get(MANIFEST_KEY)
+    if raw is None:
+        raise CacheNotFoundError(f"{location} is a Zarr group but not a cachekit cache (no '{MANIFEST_KEY}' manifest)")
+    version = raw.get("format_version") if isinstance(raw, dict) else None
+    if not isinstance(version, int):
+        raise ManifestError(f"{location}: manifest has no integer format_version")
+    if version > FORMAT_VERSION:
+        raise ForwardCompatibilityError(
+            f"{location} is cache format v{version}, newer than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): upgrade cachekit"
+        )
+    if version < MIN_FORMAT_VERSION:
+        raise BackwardCompatibilityError(
+            f"{location} is cache format v{version}, older than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): rebuild the cache"
+        )
+    try:
+        manifest = Manifest.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "manifest"
+        raise ManifestError(f"{location}: invalid manifest at {where}: {first['msg']} ({e.error_count()} problem(s))") from None
+    actual = manifest_digest(manifest)
+    if manifest.manifest_digest != actual:
+        raise ChecksumError(f"{location}: manifest does not match its digest", expected=manifest.manifest_digest, actual=actual)
+    return manifest
+
+
+class CacheReader:
+    """A read-only view of one complete cache. See the module docstring."""
+
+    def __init__(
+        self,
+        location: str,
+        *,
+        verify: bool = True,
+        storage_options: dict[str, Any] | None = None,
+        allow_incomplete: bool = False,
+    ):
+        self.location = str(location)
+        self.verify = verify
+        self._store = open_store(self.location, read_only=True, storage_options=storage_options)
+        self.objects = ObjectStore(self._store)
+        self.manifest = parse_manifest(read_root_attributes(self.objects, self.location), self.location)
+        if self.manifest.status != "complete" and not allow_incomplete:
+            done = len([k for k in self.objects.list_prefix(JOURNAL_PREFIX) if k.endswith(".json")])
+            raise IncompleteCacheError(
+                f"cache {self.location} is incomplete: {done} of {self.manifest.num_shards} shards committed "
+                "(its build is running or was interrupted; finish it with `cachekit build ... --resume`)"
+            )
+        self.specs: dict[str, ArraySpec] = {a.name: a for a in self.manifest.arrays}
+        self._column = {a.name: j for j, a in enumerate(self.manifest.arrays)}
+        self._layouts: dict[str, ShardLayout | None] = {}
+        self._zarr: dict[str, zarr.Array] = {}
+        self._indices: dict[tuple[str, int], np.ndarray] = {}
+        self._digests: dict[int, np.ndarray] = {}
+        self._meta_checked = False
+
+    # -- description ------------------------------------------------------------------------------
+
+    @property
+    def rows(self) -> int:
+        """Rows of every array."""
+        return self.manifest.rows
+
+    @property
+    def num_shards(self) -> int:
+        """Number of shards."""
+        return self.manifest.num_shards
+
+    @property
+    def fingerprint(self) -> str | None:
+        """The cache fingerprint (None while building)."""
+        return self.manifest.fingerprint
+
+    @property
+    def array_names(self) -> list[str]:
+        """Content array names, in manifest order."""
+        return list(self.specs)
+
+    def shard_range(self, shard: int) -> tuple[int, int]:
+        """``(start, stop)`` rows of ``shard``."""
+        if not 0 <= shard < self.num_shards:
+            raise IndexError(f"shard {shard} out of range 0..{self.num_shards - 1}")
+        start = shard * self.manifest.shard_rows
+        return start, min(start + self.manifest.shard_rows, self.rows)
+
+    def _names(self, names: Iterable[str] | None) -> list[str]:
+        if names is None:
+            return self.array_names
+        names = list(names)
+        unknown = [n for n in names if n not in self.specs]
+        if unknown:
+            raise UnknownArrayError(f"{self.location} has no array {unknown[0]!r}; it holds {self.array_names}")
+        return names
+
+    # -- metadata and digests ---------------------------------------------------------------------
+
+    def _check_metadata(self) -> None:
+        if self._meta_checked:
+            return
+        for name in [*self.specs, CHECKSUM_ARRAY]:
+            raw = self.objects.get(f"{name}/zarr.json")
+            if raw is None:
+                raise ChecksumError(f"{self.location}: array metadata is missing", array=name)
+            want = self.manifest.metadata_digests.get(name)
+            got = xxhash.xxh3_128_hexdigest(raw)
+            if self.verify and want is not None and want != got:
+                raise ChecksumError("array metadata (zarr.json) does not match the manifest", array=name, expected=want, actual=got)
+            dtype = dtypes.numpy_dtype(self.specs[name].dtype) if name in self.specs else np.dtype("uint64")
+            self._layouts[name] = fast_layout(json.loads(raw), dtype)
+        self._meta_checked = True
+
+    def row_digests(self, shard: int) -> np.ndarray:
+        """The stored (rows, arrays) digests of ``shard``, verified against the manifest."""
+        if shard in self._digests:
+            return self._digests[shard]
+        self._check_metadata()
+        start, stop = self.shard_range(shard)
+        digests = self._read_array_chunks(CHECKSUM_ARRAY, shard, None, check=False)[: stop - start]
+        if self.verify and self.manifest.shards:
+            rec = self.manifest.shards[shard]
+            for name, j in self._column.items():
+                got = shard_fingerprint(digests[:, j])
+                if got != rec.fingerprints[name]:
+                    raise ChecksumError("row digests do not match the manifest", array=name, shard=shard, expected=rec.fingerprints[name], actual=got)
+        self._digests[shard] = digests
+        return digests
+
+    # -- chunk access -----------------------------------------------------------------------------
+
+    def _zarr_array(self, name: str) -> zarr.Array:
+        if name not in self._zarr:
+            self._zarr[name] = zarr.open_array(self._store, path=name, mode="r")
+        return self._zarr[name]
+
+    def _shard_index(self, name: str, shard: int, layout: ShardLayout, whole: np.ndarray | None = None) -> np.ndarray:
+        key = (name, shard)
+        if key not in self._indices:
+            okey = shard_key(name, len(layout.row_shape), shard)
+            tail = whole[-layout.index_nbytes:] if whole is not None else self.objects.get_suffix(okey, layout.index_nbytes)
+            if tail is None:
+                raise ChecksumError("shard object is missing", array=name, shard=shard)
+            self._indices[key] = parse_index(tail, layout, array=name, shard=shard)
+        return self._indices[key]
+
+    def _read_array_chunks(self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True) -> np.ndarray:
+        """Rows of ``shard`` for the given chunk slots (None: all), decoded, as one array.
+
+        The result holds ``len(chunks) * chunk_rows`` rows (or the whole shard's slots), in the order
+        of ``chunks``; the caller trims rows past the end of the array.
+        """
+        self._check_metadata()
+        layout = self._layouts[name]
+        start, stop = self.shard_range(shard)
+        if layout is None:  # unrecognised codec chain: zarr-python reads it
+            arr = np.asarray(self._zarr_array(name)[start:stop])
+            if chunks is None:
+                return arr
+            c = arr.shape[0] and self.specs[name].chunk_rows
+            return np.concatenate([arr[k * c:(k + 1) * c] for k in chunks])
+        n_slots = -(-(stop - start) // layout.chunk_rows)
+        wanted = list(range(n_slots)) if chunks is None else list(chunks)
+        okey = shard_key(name, len(layout.row_shape), shard)
+        whole = None
+        if chunks is None or len(wanted) * 2 > n_slots:  # most of the shard: one request for the object
+            whole = self.objects.get_array(okey)
+            if whole is None:
+                raise ChecksumError("shard object is missing", array=name, shard=shard)
+        index = self._shard_index(name, shard, layout, whole)
+        out = np.empty((len(wanted) * layout.chunk_rows, *layout.row_shape), dtype=layout.dtype)
+        for pos, k in enumerate(wanted):
+            if not chunk_present(index, k):
+                raise ChecksumError(f"chunk {k} is absent from the shard", array=name, shard=shard)
+            off, nbytes = int(index[k, 0]), int(index[k, 1])
+            if whole is not None:
+                if off + nbytes > whole.size - layout.index_nbytes:
+                    raise ChecksumError(f"chunk {k} lies outside the shard object (truncated?)", array=name, shard=shard)
+                raw = whole[off:off + nbytes]
+            else:
+                raw = self.objects.get_range(okey, off, off + nbytes)
+                if raw is None or len(raw) != nbytes:
+                    raise ChecksumError(f"chunk {k} could not be read whole", array=name, shard=shard)
+            out[pos * layout.chunk_rows:(pos + 1) * layout.chunk_rows] = decode_chunk(raw, layout, array=name, shard=shard)
+        return out
+
+    def _verify_rows(self, name: str, shard: int, rows: np.ndarray, data: np.ndarray) -> None:
+        """Check ``data`` (rows ``rows`` of ``shard``, shard-local indices) against the row digests."""
+        if not self.verify:
+            return
+        expected = self.row_digests(shard)[rows, self._column[name]]
+        actual = row_digests(data)
+        bad = np.flatnonzero(expected != actual)
+        if bad.size:
+            i = int(bad[0])
+            start, _ = self.shard_range(shard)
+            raise ChecksumError(
+                "row does not match its digest", array=name, shard=shard, row=start + int(rows[i]),
+                expected=f"{int(expected[i]):016x}", actual=f"{int(actual[i]):016x}",
+            )
+
+    # -- public reads -----------------------------------------------------------------------------
+
+    def read_shard(self, shard: int, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
+        """Every row of ``shard`` for the named arrays (default: all)."""
+        start, stop = self.shard_range(shard)
+        out: dict[str, Any] = {}
+        local = np.arange(stop - start)
+        for name in self._names(names):
+            data = self._read_array_chunks(name, shard, None)[: stop - start]
+            self._verify_rows(name, shard, local, data)
+            out[name] = data
+        return _maybe_torch(out, torch)
+
+    def read_rows(self, start: int, stop: int, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
+        """Rows ``[start, stop)``."""
+        if not 0 <= start <= stop <= self.rows:
+            raise IndexError(f"row range [{start}, {stop}) outside 0..{self.rows}")
+        return self.read_indices(np.arange(start, stop), names, torch=torch)
+
+    def read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
+        """Rows at ``indices`` (any order, repeats allowed), each chunk read and decoded once."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.rows):
+            raise IndexError(f"row index outside 0..{self.rows - 1}")
+        names = self._names(names)
+        S = self.manifest.shard_rows
+        by_shard: dict[int, list[int]] = defaultdict(list)
+        for pos, r in enumerate(idx.tolist()):
+            by_shard[r // S].append(pos)
+        out = {n: np.empty((idx.size, *self.specs[n].row_shape), dtype=dtypes.numpy_dtype(self.specs[n].dtype)) for n in names}
+        for shard, positions in sorted(by_shard.items()):
+            local = idx[positions] - shard * S
+            for name in names:
+                C = self.specs[name].chunk_rows
+                chunk_ids = np.unique(local // C)
+                slot = {int(k): i for i, k in enumerate(chunk_ids)}
+                n_slots = -(-(self.shard_range(shard)[1] - shard * S) // C)
+                data = self._read_array_chunks(name, shard, None if len(chunk_ids) == n_slots else chunk_ids.tolist())
+                if len(chunk_ids) == n_slots:
+                    rows_in_data = local
+                else:
+                    rows_in_data = np.array([slot[int(r // C)] * C + int(r % C) for r in local], dtype=np.int64)
+                picked = data[rows_in_data]
+                self._verify_rows(name, shard, local, picked)
+                out[name][positions] = picked
+        return _maybe_torch(out, torch)
+
+    def stored_nbytes(self, name: str) -> int:
+        """Bytes the array's shard objects occupy in storage."""
+        from zarr.core.sync import sync
+
+        spec = self.specs[name]
+        total = 0
+        for shard in range(self.num_shards):
+            total += int(sync(self._store.getsize(shard_key(name, len(spec.row_shape), shard))))
+        return total
+
+
+def _maybe_torch(out: dict[str, np.ndarray], torch: bool) -> dict[str, Any]:
+    return {k: dtypes.to_torch(v) for k, v in out.items()} if torch else out

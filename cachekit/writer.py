@@ -1,0 +1,290 @@
+"""The cache writer: whole shards at a time, a commit journal, the manifest written last.
+
+Lifecycle::
+
+    with CacheWriter.create(out, arrays=specs, rows=n, shard_rows=S, provenance=prov) as w:
+        for shard in w.pending_shards():
+            w.write_shard(shard, {name: array, ...}, source_digest=...)   # or submit_shard(...)
+        manifest = w.finish()
+
+A shard is committed when its journal record ``_journal/shard-NNNNNN.json`` exists; the record is
+written (atomically) only after every array's shard object and the row digests are stored. A crash
+therefore loses at most the shards in flight, and ``CacheWriter.open`` + ``pending_shards`` resume
+from the journal. Shards are the unit of ownership: writers in different processes may write
+disjoint shards of one cache concurrently (two writers of one Zarr shard would lose data). The
+manifest is rewritten with ``status="complete"`` only by :meth:`finish`, after all shards are
+committed; until then every reader refuses the cache as incomplete.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import zarr
+
+from . import dtypes
+from .errors import CacheExistsError, IncompleteCacheError, ShapeError, UnknownArrayError
+from .fingerprint import (
+    array_fingerprint,
+    cache_fingerprint,
+    combine_hex,
+    digest_json,
+    row_digests,
+    shard_fingerprint,
+)
+from .schemas import FORMAT_NAME, FORMAT_VERSION, ArraySpec, Manifest, Provenance, ShardRecord
+from .store import (
+    CHECKSUM_ARRAY,
+    JOURNAL_PREFIX,
+    MANIFEST_KEY,
+    ObjectStore,
+    create_content_array,
+    iter_shards,
+    open_store,
+    read_root_attributes,
+)
+
+__all__ = ["CacheWriter", "write_manifest"]
+
+
+def _journal_key(shard: int) -> str:
+    return f"{JOURNAL_PREFIX}shard-{shard:06d}.json"
+
+
+def manifest_digest(manifest: Manifest) -> str:
+    """xxh3-128 of the manifest's canonical JSON, ``manifest_digest`` itself left out."""
+    return digest_json(manifest.model_dump(mode="json", exclude={"manifest_digest"}))
+
+
+def write_manifest(objects: ObjectStore, manifest: Manifest) -> Manifest:
+    """Seal ``manifest`` with its digest and write it as the root group's zarr.json (atomic)."""
+    sealed = manifest.model_copy(update={"manifest_digest": manifest_digest(manifest)})
+    doc = {"zarr_format": 3, "node_type": "group", "attributes": {MANIFEST_KEY: sealed.model_dump(mode="json")}}
+    objects.set("zarr.json", json.dumps(doc, indent=1).encode())
+    return sealed
+
+
+class CacheWriter:
+    """Writes the shards of one cache; see the module docstring for the lifecycle."""
+
+    def __init__(self, location: str, manifest: Manifest, *, storage_options: dict[str, Any] | None = None, threads: int = 2):
+        self.location = str(location)
+        self.manifest = manifest
+        self._store = open_store(self.location, read_only=False, storage_options=storage_options)
+        self._objects = ObjectStore(self._store)
+        self._arrays = {a.name: zarr.open_array(self._store, path=a.name, mode="r+") for a in manifest.arrays}
+        self._checksums = zarr.open_array(self._store, path=CHECKSUM_ARRAY, mode="r+")
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cachekit-write")
+        # Bounded in-flight work: a producer faster than storage blocks instead of filling memory.
+        self._slots = threading.BoundedSemaphore(threads + 1)
+        self._futures: list[Future[ShardRecord]] = []
+
+    # -- creation and reopening ------------------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls,
+        location: str,
+        *,
+        arrays: Sequence[ArraySpec],
+        rows: int,
+        shard_rows: int,
+        provenance: Provenance,
+        storage_options: dict[str, Any] | None = None,
+        threads: int = 2,
+    ) -> CacheWriter:
+        """Create an empty cache (status ``building``) at ``location``, which must not exist or be empty."""
+        manifest = Manifest(
+            format=FORMAT_NAME,
+            format_version=FORMAT_VERSION,
+            status="building",
+            rows=rows,
+            shard_rows=shard_rows,
+            arrays=list(arrays),
+            provenance=provenance,
+        )
+        store = open_store(str(location), read_only=False, storage_options=storage_options)
+        objects = ObjectStore(store)
+        if not objects.is_empty():
+            raise CacheExistsError(
+                f"output {location} already exists and is not empty: pass --resume to continue that build, "
+                "or choose another output path"
+            )
+        write_manifest(objects, manifest)  # first: the location is visibly an (incomplete) cache
+        for spec in arrays:
+            create_content_array(store, spec, rows, shard_rows)
+        zarr.create_array(
+            store, name=CHECKSUM_ARRAY, shape=(rows, len(arrays)), dtype="uint64",
+            chunks=(shard_rows, len(arrays)), shards=(shard_rows, len(arrays)),
+            compressors=None, filters=None, fill_value=0, config={"write_empty_chunks": True},
+        )
+        return cls(location, manifest, storage_options=storage_options, threads=threads)
+
+    @classmethod
+    def open(cls, location: str, *, storage_options: dict[str, Any] | None = None, threads: int = 2) -> CacheWriter:
+        """Reopen a cache that is still ``building`` (to resume, or as one of several writers)."""
+        from .reader import parse_manifest  # the reader owns version checks
+
+        store = open_store(str(location), read_only=False, storage_options=storage_options)
+        manifest = parse_manifest(read_root_attributes(ObjectStore(store), str(location)), str(location))
+        if manifest.status == "complete":
+            raise CacheExistsError(f"cache {location} is already complete; nothing to resume")
+        return cls(location, manifest, storage_options=storage_options, threads=threads)
+
+    # -- shards -----------------------------------------------------------------------------------
+
+    def committed(self) -> dict[int, ShardRecord]:
+        """Journal records of the shards committed so far, by shard index."""
+        out: dict[int, ShardRecord] = {}
+        for key in self._objects.list_prefix(JOURNAL_PREFIX):
+            if not key.endswith(".json"):
+                continue  # a temporary file of an interrupted atomic write
+            raw = self._objects.get(key)
+            if raw is None:
+                continue
+            rec = ShardRecord.model_validate_json(raw)
+            out[rec.index] = rec
+        return out
+
+    def pending_shards(self) -> list[int]:
+        """Shard indices not yet committed, in order."""
+        done = self.committed()
+        return [i for i, _, _ in iter_shards(self.manifest.rows, self.manifest.shard_rows) if i not in done]
+
+    def shard_range(self, shard: int) -> tuple[int, int]:
+        """``(start, stop)`` rows of ``shard``."""
+        if not 0 <= shard < self.manifest.num_shards:
+            raise IndexError(f"shard {shard} out of range 0..{self.manifest.num_shards - 1}")
+        start = shard * self.manifest.shard_rows
+        return start, min(start + self.manifest.shard_rows, self.manifest.rows)
+
+    def _check(self, shard: int, data: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        start, stop = self.shard_range(shard)
+        names = [a.name for a in self.manifest.arrays]
+        missing, extra = sorted(set(names) - set(data)), sorted(set(data) - set(names))
+        if extra:
+            raise UnknownArrayError(f"shard {shard}: arrays {extra} are not in this cache (it holds {names})")
+        if missing:
+            raise ShapeError(f"shard {shard}: no data for arrays {missing}")
+        out: dict[str, np.ndarray] = {}
+        for spec in self.manifest.arrays:
+            arr = np.asarray(data[spec.name])
+            want_shape = (stop - start, *spec.row_shape)
+            want_dtype = dtypes.numpy_dtype(spec.dtype)
+            if arr.shape != want_shape or arr.dtype != want_dtype:
+                raise ShapeError(
+                    f"{spec.name}, shard {shard}: got {arr.shape} {arr.dtype}, expected {want_shape} {spec.dtype}"
+                )
+            if arr.dtype.kind == "f" or spec.dtype == "bfloat16":
+                bad = ~np.isfinite(arr.astype(np.float32) if spec.dtype == "bfloat16" else arr)
+                if bad.any():
+                    row = start + int(np.argwhere(bad)[0][0])
+                    raise ShapeError(f"{spec.name}: non-finite value (NaN or inf) at row {row} (shard {shard})")
+            out[spec.name] = np.ascontiguousarray(arr)
+        return out
+
+    def write_shard(self, shard: int, data: Mapping[str, np.ndarray], *, source_digest: str) -> ShardRecord:
+        """Store one whole shard of every array, then commit it in the journal. Returns its record."""
+        checked = self._check(shard, data)
+        return self._write(shard, checked, source_digest)
+
+    def _write(self, shard: int, data: dict[str, np.ndarray], source_digest: str) -> ShardRecord:
+        start, stop = self.shard_range(shard)
+        digests = np.stack([row_digests(data[a.name]) for a in self.manifest.arrays], axis=1)
+        for spec in self.manifest.arrays:
+            self._arrays[spec.name][start:stop] = data[spec.name]
+        self._checksums[start:stop] = digests
+        record = ShardRecord(
+            index=shard,
+            start=start,
+            stop=stop,
+            fingerprints={a.name: shard_fingerprint(digests[:, j]) for j, a in enumerate(self.manifest.arrays)},
+            source_digest=source_digest,
+        )
+        self._objects.set(_journal_key(shard), record.model_dump_json().encode())  # the commit point
+        return record
+
+    def submit_shard(self, shard: int, data: Mapping[str, np.ndarray], *, source_digest: str) -> Future[ShardRecord]:
+        """Like :meth:`write_shard`, but hashing, encoding and I/O run on the writer's threads.
+
+        Validation happens here, in the caller's thread, so bad data fails fast. Blocks while the
+        writer already has its maximum of shards in flight.
+        """
+        checked = self._check(shard, data)
+        self._slots.acquire()
+        fut = self._pool.submit(self._write, shard, checked, source_digest)
+        fut.add_done_callback(lambda _f: self._slots.release())
+        self._futures.append(fut)
+        return fut
+
+    def flush(self) -> list[ShardRecord]:
+        """Wait for every submitted shard; re-raises the first write error."""
+        futures, self._futures = self._futures, []
+        return [f.result() for f in futures]
+
+    # -- finishing ----------------------------------------------------------------------------------
+
+    def finish(self) -> Manifest:
+        """Seal the cache: all shards must be committed. Writes the complete manifest, last."""
+        self.flush()
+        records = self.committed()
+        missing = [i for i, _, _ in iter_shards(self.manifest.rows, self.manifest.shard_rows) if i not in records]
+        if missing:
+            raise IncompleteCacheError(
+                f"cannot finish {self.location}: {len(missing)} of {self.manifest.num_shards} shards not committed "
+                f"(first missing: {missing[0]})"
+            )
+        digests = np.asarray(self._checksums[:])
+        shards = [records[i] for i in range(self.manifest.num_shards)]
+        for j, spec in enumerate(self.manifest.arrays):  # the journal must agree with what is stored
+            for rec in shards:
+                if shard_fingerprint(digests[rec.start:rec.stop, j]) != rec.fingerprints[spec.name]:
+                    raise IncompleteCacheError(
+                        f"cannot finish {self.location}: stored row digests of {spec.name} in shard {rec.index} "
+                        "disagree with its journal record (rewrite that shard)"
+                    )
+        fps = {
+            a.name: array_fingerprint(a.name, a.dtype, a.row_shape, digests[:, j]) for j, a in enumerate(self.manifest.arrays)
+        }
+        dataset = self.manifest.provenance.dataset.model_copy(
+            update={"source_digest": combine_hex(r.source_digest for r in shards)}
+        )
+        provenance = self.manifest.provenance.model_copy(update={"dataset": dataset})
+        meta_digests = {}
+        import xxhash
+
+        for name in [*(a.name for a in self.manifest.arrays), CHECKSUM_ARRAY]:
+            meta_digests[name] = xxhash.xxh3_128_hexdigest(self._objects.get(f"{name}/zarr.json") or b"")
+        complete = self.manifest.model_copy(
+            update={
+                "status": "complete",
+                "shards": shards,
+                "array_fingerprints": fps,
+                "fingerprint": cache_fingerprint(fps),
+                "provenance": provenance,
+                "metadata_digests": meta_digests,
+            }
+        )
+        complete = Manifest.model_validate(complete.model_dump())  # re-run the consistency checks
+        self.manifest = write_manifest(self._objects, complete)
+        for key in self._objects.list_prefix(JOURNAL_PREFIX):  # redundant once the manifest is sealed
+            self._objects.delete(key)
+        return self.manifest
+
+    def close(self) -> None:
+        """Wait for in-flight shards (so what was written is committed) and release threads."""
+        try:
+            self.flush()
+        finally:
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> CacheWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
