@@ -24,7 +24,7 @@ from zarr.core.dtype.common import (
 )
 from zarr.errors import DataTypeValidationError
 
-__all__ = ["BFloat16", "numpy_dtype", "register_bfloat16", "to_torch"]
+__all__ = ["BFloat16", "numpy_dtype", "register_bfloat16", "to_numpy", "to_torch"]
 
 _BF16 = np.dtype(ml_dtypes.bfloat16)
 
@@ -125,3 +125,11 @@ def to_torch(array: np.ndarray) -> torch.Tensor:
 
 
 register_bfloat16()
+
+
+def to_numpy(tensor: torch.Tensor) -> np.ndarray:
+    """A CPU tensor as numpy; ``torch.bfloat16`` becomes ``ml_dtypes.bfloat16`` bit for bit."""
+    t = tensor.detach().cpu().contiguous()
+    if t.dtype == torch.bfloat16:
+        return t.view(torch.uint16).numpy().view(_BF16)
+    return t.numpy()

@@ -1,0 +1,182 @@
+"""The ``cachekit`` command: one subcommand per stage, each a thin wrapper over a library function.
+
+Exit codes: 0 success; 1 a check ran and found a difference (verify, diff); 2 unusable input or
+usage (a clear one-line error; ``--debug`` shows the traceback); 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = ["main"]
+
+
+def _emit(obj: Any, as_json: bool, text: str) -> None:
+    print(json.dumps(obj, indent=2, default=str) if as_json else text)
+
+
+def cmd_toy_dataset(a: argparse.Namespace) -> int:
+    """Write the embedded toy LeRobot dataset."""
+    from .toy import make_toy_dataset
+
+    root = make_toy_dataset(a.out, episodes=a.episodes, seed=a.seed, image_size=a.image_size)
+    print(f"wrote toy LeRobot dataset ({a.episodes} episodes, seed {a.seed}) to {root}")
+    return 0
+
+
+def cmd_build(a: argparse.Namespace) -> int:
+    """Run or resume a build."""
+    from .build import BuildOptions, build
+    from .source import parse_key_overrides
+
+    opts = BuildOptions(
+        dataset=a.dataset, root=a.root, teacher=a.teacher, out=a.out, resume=a.resume, batch_size=a.batch_size,
+        shard_rows=a.shard_rows, chunk_rows=a.chunk_rows, key_overrides=parse_key_overrides(a.map),
+        episodes=_episodes(a.episodes), num_workers=a.num_workers, progress=not a.quiet, video_backend=a.video_backend,
+    )
+    manifest = build(opts, log=lambda s: print(s, file=sys.stderr))
+    if manifest is not None:
+        _emit({"location": a.out, "rows": manifest.rows, "shards": manifest.num_shards, "fingerprint": manifest.fingerprint},
+              a.json, f"cache {a.out}: {manifest.rows} rows, {manifest.num_shards} shards, fingerprint {manifest.fingerprint}")
+    return 0
+
+
+def _episodes(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    from .errors import ConfigError
+
+    out: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.partition("-")
+        try:
+            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+        except ValueError:
+            raise ConfigError(f"--episodes expects e.g. '0-9,12', got {text!r}") from None
+    return out
+
+
+def cmd_info(a: argparse.Namespace) -> int:
+    """Describe a cache."""
+    from .info import cache_info, format_info
+
+    info = cache_info(a.cache)
+    _emit(info, a.json, format_info(info))
+    return 0
+
+
+def cmd_verify(a: argparse.Namespace) -> int:
+    """Check integrity: every row digest and fingerprint."""
+    from .verify import verify
+
+    rep = verify(a.cache, workers=a.workers)
+    lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
+    status = "OK" if rep.ok else "FAILED"
+    text = "\n".join([*lines, f"verify {status}: {rep.location}: {rep.shards} shards x {rep.arrays} arrays, "
+                      f"fingerprint {rep.recomputed_fingerprint or '(not recomputed)'}"
+                      + ("" if rep.ok or not rep.recomputed_fingerprint else f" (manifest says {rep.fingerprint})")])
+    _emit(rep.to_json(), a.json, text)
+    return 0 if rep.ok else 1
+
+
+def cmd_diff(a: argparse.Namespace) -> int:
+    """Compare two caches by content."""
+    from .verify import diff
+
+    rep = diff(a.a, a.b)
+    lines = []
+    for d in rep.arrays:
+        if d.identical:
+            continue
+        extra = f", {d.differing_rows} rows in shards {d.differing_shards[:10]}, first rows {d.first_rows}, max |diff| {d.max_abs_diff}" if d.differing_rows else ""
+        lines.append(f"{d.array}: {d.detail}{extra}")
+    lines.append("identical content" if rep.identical else f"caches differ ({rep.fingerprint_a} vs {rep.fingerprint_b})")
+    _emit(rep.to_json(), a.json, "\n".join(lines))
+    return 0 if rep.identical else 1
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    """The README's first command: toy dataset -> caches for both synthetic teachers -> verify -> info."""
+    from .demo import run_demo
+
+    return run_demo(a.out, fresh=a.fresh)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cachekit", description="Teacher caches for offline VLA recovery: build, verify, read, serve.")
+    p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    t = sub.add_parser("toy-dataset", help="write the embedded toy LeRobot v3 dataset")
+    t.add_argument("out", help="output directory (must not exist)")
+    t.add_argument("--episodes", type=int, default=8, help="episodes to record (default 8: builds in seconds)")
+    t.add_argument("--seed", type=int, default=0, help="seed of scene layouts and expert noise (default 0)")
+    t.add_argument("--image-size", type=int, default=64, help="camera resolution in pixels (default 64, square)")
+    t.set_defaults(func=cmd_toy_dataset)
+
+    b = sub.add_parser("build", help="one teacher pass over a LeRobot dataset into a cache")
+    b.add_argument("--dataset", required=True, help="LeRobot dataset: a local root, or a repo id (resolved locally, never downloaded)")
+    b.add_argument("--root", help="local root of the dataset when --dataset is a repo id")
+    b.add_argument("--teacher", required=True, help="teacher name (synthetic-oft, synthetic-cogact) or checkpoint directory")
+    b.add_argument("--out", required=True, help="cache location: a path or fsspec URL; must not exist unless --resume")
+    b.add_argument("--resume", action="store_true", help="continue an interrupted build at --out from its last committed shard")
+    b.add_argument("--batch-size", type=int, default=8, help="teacher batch size (default 8, OpenVLA-OFT's per-GPU batch); part of the build's identity")
+    b.add_argument("--shard-rows", type=int, default=256, help="rows per shard, the unit of commit/resume/transfer (default 256: ~200 MB of OFT rows)")
+    b.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of large arrays, the unit of random reads (default 16)")
+    b.add_argument("--map", action="append", default=[], metavar="ROLE=KEY", help="dataset key for a role (primary, wrist, state, action); repeatable")
+    b.add_argument("--episodes", help="episodes to use, e.g. '0-9,12' (default all)")
+    b.add_argument("--num-workers", type=int, default=2, help="DataLoader decode workers (default 2, this machine's cores)")
+    b.add_argument("--video-backend", help="lerobot video backend (torchcodec or pyav; default: lerobot's choice)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--json", action="store_true", help="print the result as JSON")
+    b.set_defaults(func=cmd_build)
+
+    i = sub.add_parser("info", help="rows, arrays, codecs, sizes, provenance and fingerprint of a cache")
+    i.add_argument("cache", help="cache path or fsspec URL")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=cmd_info)
+
+    v = sub.add_parser("verify", help="recompute every fingerprint and check storage integrity (exit 1 on any difference)")
+    v.add_argument("cache", help="cache path or fsspec URL")
+    v.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel shard checks (default: CPU count)")
+    v.add_argument("--json", action="store_true", help="print JSON")
+    v.set_defaults(func=cmd_verify)
+
+    d = sub.add_parser("diff", help="compare two caches by content (exit 1 when they differ)")
+    d.add_argument("a", help="first cache")
+    d.add_argument("b", help="second cache")
+    d.add_argument("--json", action="store_true", help="print JSON")
+    d.set_defaults(func=cmd_diff)
+
+    m = sub.add_parser("demo", help="toy dataset -> build (both synthetic teachers) -> verify -> info")
+    m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")
+    m.add_argument("--fresh", action="store_true", help="delete --out first and rebuild everything")
+    m.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = _parser().parse_args(argv)
+    from .errors import CachekitError
+
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("cachekit: interrupted", file=sys.stderr)
+        return 130
+    except CachekitError as e:
+        if args.debug:
+            raise
+        print(f"cachekit {args.command}: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except (OSError, ValueError) as e:  # e.g. an unreadable path: still one line, still exit 2
+        if args.debug:
+            raise
+        print(f"cachekit {args.command}: error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 2

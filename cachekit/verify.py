@@ -1,0 +1,180 @@
+"""``cachekit verify`` and ``cachekit diff``: is what is stored what was written, and are two caches the same.
+
+verify recomputes every row digest from the decoded bytes of every shard of every array (in
+parallel), compares them with the stored row digests and the manifest's shard fingerprints, and
+recomputes the array and cache fingerprints. It reports every problem, not only the first.
+
+diff compares two caches by content: arrays with equal fingerprints are identical whatever their
+codecs, chunking or shard size; for the others it names the differing shards (of the first cache),
+the first differing rows and the largest absolute difference.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import ChecksumError
+from .fingerprint import array_fingerprint, cache_fingerprint, row_digests, shard_fingerprint
+from .reader import CacheReader
+
+__all__ = ["DiffReport", "Problem", "VerifyReport", "diff", "verify"]
+
+
+@dataclass
+class Problem:
+    """One thing verify found wrong."""
+
+    array: str
+    shard: int | None
+    kind: str  # "checksum", "decode", "fingerprint", "metadata"
+    detail: str
+    rows: list[int] = field(default_factory=list)
+
+
+@dataclass
+class VerifyReport:
+    """What verify checked and found."""
+
+    location: str
+    fingerprint: str | None
+    recomputed_fingerprint: str | None
+    shards: int
+    arrays: int
+    problems: list[Problem]
+
+    @property
+    def ok(self) -> bool:
+        """True when every check held."""
+        return not self.problems and self.fingerprint == self.recomputed_fingerprint
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able form (``--json``)."""
+        return {**asdict(self), "ok": self.ok}
+
+
+def _check_shard(reader: CacheReader, shard: int) -> tuple[list[Problem], dict[str, np.ndarray]]:
+    problems: list[Problem] = []
+    computed: dict[str, np.ndarray] = {}
+    try:
+        stored = reader.row_digests(shard)
+    except ChecksumError as e:
+        return [Problem(e.array or "checksums/rows", shard, "checksum", str(e))], computed
+    start, stop = reader.shard_range(shard)
+    rec = reader.manifest.shards[shard]
+    for j, name in enumerate(reader.array_names):
+        try:
+            data = reader._read_array_chunks(name, shard, None)[: stop - start]
+        except ChecksumError as e:
+            problems.append(Problem(name, shard, "decode", str(e)))
+            continue
+        digests = row_digests(data)
+        computed[name] = digests
+        bad = np.flatnonzero(digests != stored[:, j])
+        if bad.size:
+            problems.append(Problem(name, shard, "checksum", f"{bad.size} row(s) do not match their digests",
+                                    rows=[start + int(b) for b in bad[:10]]))
+        elif shard_fingerprint(digests) != rec.fingerprints[name]:
+            problems.append(Problem(name, shard, "fingerprint", "shard fingerprint differs from the manifest"))
+    return problems, computed
+
+
+def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] | None = None) -> VerifyReport:
+    """Check every shard of every array of the cache at ``location``; see the module docstring."""
+    reader = CacheReader(location, storage_options=storage_options)  # manifest + metadata checks raise here
+    problems: list[Problem] = []
+    try:
+        reader._check_metadata()
+    except ChecksumError as e:
+        problems.append(Problem(e.array or "?", None, "metadata", str(e)))
+        return VerifyReport(location, reader.fingerprint, None, reader.num_shards, len(reader.array_names), problems)
+    local = threading.local()
+
+    def task(shard: int) -> tuple[list[Problem], dict[str, np.ndarray]]:
+        if not hasattr(local, "reader"):
+            local.reader = CacheReader(location, storage_options=storage_options)
+        return _check_shard(local.reader, shard)
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        results = list(pool.map(task, range(reader.num_shards)))
+    per_array: dict[str, list[np.ndarray]] = {n: [] for n in reader.array_names}
+    for probs, computed in results:
+        problems += probs
+        for n in per_array:
+            per_array[n].append(computed.get(n))
+    recomputed = None
+    if not problems:
+        fps = {}
+        for spec in reader.manifest.arrays:
+            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, np.concatenate(per_array[spec.name]))
+            if fps[spec.name] != reader.manifest.array_fingerprints[spec.name]:
+                problems.append(Problem(spec.name, None, "fingerprint", "array fingerprint differs from the manifest"))
+        recomputed = cache_fingerprint(fps)
+    return VerifyReport(location, reader.fingerprint, recomputed, reader.num_shards, len(reader.array_names), problems)
+
+
+@dataclass
+class ArrayDiff:
+    """How one array differs between two caches."""
+
+    array: str
+    identical: bool
+    detail: str = ""
+    differing_rows: int = 0
+    differing_shards: list[int] = field(default_factory=list)
+    first_rows: list[int] = field(default_factory=list)
+    max_abs_diff: float | None = None
+
+
+@dataclass
+class DiffReport:
+    """Result of :func:`diff`."""
+
+    a: str
+    b: str
+    fingerprint_a: str | None
+    fingerprint_b: str | None
+    arrays: list[ArrayDiff]
+
+    @property
+    def identical(self) -> bool:
+        """True when the caches hold the same content."""
+        return self.fingerprint_a == self.fingerprint_b and all(d.identical for d in self.arrays)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able form (``--json``)."""
+        return {**asdict(self), "identical": self.identical}
+
+
+def _all_digests(r: CacheReader, name: str) -> np.ndarray:
+    j = r.array_names.index(name)
+    return np.concatenate([r.row_digests(s)[:, j] for s in range(r.num_shards)])
+
+
+def diff(a: str, b: str, *, max_rows: int = 4096) -> DiffReport:
+    """Compare the content of caches ``a`` and ``b``; the max |difference| is taken over at most ``max_rows`` rows."""
+    ra, rb = CacheReader(a), CacheReader(b)
+    out: list[ArrayDiff] = []
+    for name in sorted(set(ra.array_names) | set(rb.array_names)):
+        if name not in ra.specs or name not in rb.specs:
+            out.append(ArrayDiff(name, False, f"only in {'the first' if name in ra.specs else 'the second'} cache"))
+            continue
+        sa, sb = ra.specs[name], rb.specs[name]
+        if (sa.dtype, sa.row_shape, ra.rows) != (sb.dtype, sb.row_shape, rb.rows):
+            out.append(ArrayDiff(name, False, f"{ra.rows}x{sa.row_shape} {sa.dtype} vs {rb.rows}x{sb.row_shape} {sb.dtype}"))
+            continue
+        if ra.manifest.array_fingerprints[name] == rb.manifest.array_fingerprints[name]:
+            out.append(ArrayDiff(name, True))
+            continue
+        rows = np.flatnonzero(_all_digests(ra, name) != _all_digests(rb, name))
+        sample = rows[:max_rows]
+        va = ra.read_indices(sample, [name])[name].astype(np.float64)
+        vb = rb.read_indices(sample, [name])[name].astype(np.float64)
+        mad = float(np.max(np.abs(va - vb))) if sample.size else None
+        shards = sorted({int(r) // ra.manifest.shard_rows for r in rows})
+        out.append(ArrayDiff(name, False, "content differs", int(rows.size), shards, [int(r) for r in rows[:10]], mad))
+    return DiffReport(a, b, ra.fingerprint, rb.fingerprint, out)

@@ -1,0 +1,239 @@
+"""Shared pieces of the cachekit benchmarks (tools/bench/read.py, tools/bench/write.py).
+
+Not a benchmark itself: it makes the OFT-shaped synthetic rows, the cachekit array specs for each
+codec variant, a throw-away provenance, and small timing/printing helpers. The scripts import it
+from their own folder (``python tools/bench/read.py`` puts tools/bench on ``sys.path``).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import platform
+import shutil
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import ml_dtypes
+import numpy as np
+import xxhash
+
+BF16 = np.dtype(ml_dtypes.bfloat16)
+
+#: name -> (row_shape, numpy dtype, manifest dtype name)
+LAYOUT: dict[str, tuple[tuple[int, ...], np.dtype, str]] = {
+    "teacher/hidden": ((56, 4096), BF16, "bfloat16"),
+    "inputs/image_primary": ((224, 224, 3), np.dtype("uint8"), "uint8"),
+    "inputs/image_wrist": ((224, 224, 3), np.dtype("uint8"), "uint8"),
+    "inputs/token_ids": ((64,), np.dtype("int32"), "int32"),
+    "targets/actions": ((8, 7), np.dtype("float32"), "float32"),
+    "index/episode_index": ((), np.dtype("int64"), "int64"),
+    "index/frame_index": ((), np.dtype("int64"), "int64"),
+    "index/source_row": ((), np.dtype("int64"), "int64"),
+}
+NAMES = list(LAYOUT)
+FRAMES = ("inputs/image_primary", "inputs/image_wrist")
+ROW_BYTES = sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d, _ in LAYOUT.values())
+EPISODE_LEN = 50
+
+
+def flat_name(name: str) -> str:
+    """``teacher/hidden`` -> ``teacher__hidden`` (for formats whose keys cannot hold '/')."""
+    return name.replace("/", "__")
+
+
+# -- synthetic data -------------------------------------------------------------------------------
+
+
+def _render(rng: np.random.Generator, n: int, size: int, t0: int, zoom: float, noise: float = 1.0) -> np.ndarray:
+    """``n`` smooth, rendered-looking RGB frames: a lit gradient background, a table edge, four
+    shaded coloured discs that drift along a trajectory, and mild sensor noise (gaussian, ``noise``
+    grey levels std; 0 gives noiseless renders, which compress far better)."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
+    out = np.empty((n, size, size, 3), dtype=np.uint8)
+    base = np.stack([0.55 + 0.25 * xx, 0.50 + 0.20 * yy, 0.45 + 0.15 * (1 - xx)], axis=-1) * 255
+    base[yy > 0.62] *= 0.7  # a table edge
+    colors = np.array([[220, 40, 40], [40, 200, 60], [50, 70, 220], [230, 210, 40]], np.float32)
+    for i in range(n):
+        t = (t0 + i) % EPISODE_LEN
+        ep = (t0 + i) // EPISODE_LEN
+        img = base.copy()
+        for k in range(4):
+            phase = ep * 1.7 + k * 1.3
+            cx = 0.5 + 0.3 * np.cos(phase) * zoom + 0.004 * t * (k - 1.5)
+            cy = 0.5 + 0.3 * np.sin(phase) * zoom - 0.003 * t
+            r = 0.07 * zoom
+            d2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (r * r)
+            inside = d2 < 1.0
+            shade = (1.0 - 0.35 * d2[inside])[:, None]
+            img[inside] = colors[k] * shade
+        if noise > 0:
+            img += rng.normal(0.0, noise, img.shape).astype(np.float32)
+        np.clip(img, 0, 255, out=img)
+        out[i] = img.astype(np.uint8)
+    return out
+
+
+def make_rows(rows: int, seed: int = 0, *, noise: float = 1.0, progress: bool = True) -> dict[str, np.ndarray]:
+    """The benchmark rows, all in memory: ~760 KB a row (``ROW_BYTES``).
+
+    hidden: bf16 of N(0, 1) (realistic to compress: bf16 activations are close to incompressible);
+    frames: rendered scenes (see :func:`_render`); the small arrays: plausible ranges.
+    """
+    rng = np.random.default_rng(seed)
+    data = {n: np.empty((rows, *s), dtype=d) for n, (s, d, _) in LAYOUT.items()}
+    step = 64
+    t = time.perf_counter()
+    for a in range(0, rows, step):
+        b = min(a + step, rows)
+        data["teacher/hidden"][a:b] = rng.standard_normal((b - a, 56, 4096), dtype=np.float32).astype(BF16)
+        data["inputs/image_primary"][a:b] = _render(rng, b - a, 224, a, 1.0, noise)
+        data["inputs/image_wrist"][a:b] = _render(rng, b - a, 224, a, 2.5, noise)
+    data["inputs/token_ids"][:] = rng.integers(0, 32000, (rows, 64), dtype=np.int32)
+    data["targets/actions"][:] = rng.uniform(-1, 1, (rows, 8, 7)).astype(np.float32)
+    r = np.arange(rows, dtype=np.int64)
+    data["index/episode_index"][:] = r // EPISODE_LEN
+    data["index/frame_index"][:] = r % EPISODE_LEN
+    data["index/source_row"][:] = r
+    if progress:
+        print(f"generated {rows} rows ({rows * ROW_BYTES / 1e9:.2f} GB) in {time.perf_counter() - t:.1f}s", flush=True)
+    return data
+
+
+def row_digest(x: np.ndarray) -> int:
+    """xxh3-64 of one row's bytes (used to check that a reader delivered the right rows)."""
+    return xxhash.xxh3_64_intdigest(np.ascontiguousarray(x).view(np.uint8).reshape(-1))
+
+
+def reference_digests(data: dict[str, np.ndarray]) -> dict[str, tuple[int, int, int]]:
+    """Per array: digests of the first row, the middle row and the last row."""
+    n = len(next(iter(data.values())))
+    return {k: (row_digest(v[0]), row_digest(v[n // 2]), row_digest(v[n - 1])) for k, v in data.items()}
+
+
+# -- cachekit specs -------------------------------------------------------------------------------
+
+
+def specs(hidden: str, frames: str, chunk_rows: int) -> list[Any]:
+    """cachekit ArraySpecs; ``hidden`` in {none, zstd}, ``frames`` in {none, lz4}; small arrays: none."""
+    from cachekit.schemas import ArraySpec, CodecSpec
+
+    codec = {
+        "none": CodecSpec(name="none"),
+        "zstd": CodecSpec(name="zstd", level=3),
+        "lz4": CodecSpec(name="blosc-lz4", level=5, shuffle="none"),
+    }
+    out = []
+    for name, (shape, _, dt) in LAYOUT.items():
+        c = codec[hidden] if name == "teacher/hidden" else codec[frames] if name in FRAMES else codec["none"]
+        out.append(ArraySpec(name=name, dtype=dt, row_shape=shape, chunk_rows=chunk_rows, codec=c))
+    return out
+
+
+def provenance(rows: int, shard_rows: int) -> Any:
+    """A syntactically valid provenance for a synthetic cache."""
+    from cachekit.schemas import BuildConfig, DatasetProvenance, Provenance, TeacherProvenance
+
+    return Provenance(
+        dataset=DatasetProvenance(repo_id="bench/synthetic", codebase_version="v3.0", fps=10, total_frames=rows, key_map={}, action_horizon=8),
+        teacher=TeacherProvenance(name="bench", family="synthetic-oft", weights_digest="0" * 32, config={}, config_digest="0" * 32),
+        preprocessing={}, build=BuildConfig(shard_rows=shard_rows, batch_size=shard_rows, num_workers=0),
+        software={}, created_at="bench",
+    )
+
+
+def write_cachekit(path: str, data: dict[str, np.ndarray], spec_list: list[Any], shard_rows: int, threads: int = 2) -> Any:
+    """Build a cachekit cache at ``path`` from ``data`` (the public writer API); returns the manifest."""
+    from cachekit.writer import CacheWriter
+
+    rows = len(data[NAMES[0]])
+    with CacheWriter.create(path, arrays=spec_list, rows=rows, shard_rows=shard_rows, provenance=provenance(rows, shard_rows), threads=threads) as w:
+        for s in w.pending_shards():
+            a, b = w.shard_range(s)
+            w.submit_shard(s, {k: v[a:b] for k, v in data.items()}, source_digest="0" * 32)
+        return w.finish()
+
+
+# -- timing and output ----------------------------------------------------------------------------
+
+
+def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[list[float], Any]:
+    """Run ``fn`` ``warmup`` times untimed, then ``repeats`` times timed; (seconds list, last result)."""
+    res = None
+    for _ in range(warmup):
+        res = fn()
+    times = []
+    for _ in range(repeats):
+        gc.collect()
+        t = time.perf_counter()
+        res = fn()
+        times.append(time.perf_counter() - t)
+    return times, res
+
+
+def du(path: str) -> int:
+    """Bytes of all files under ``path``."""
+    if os.path.isfile(path):
+        return os.path.getsize(path)
+    total = 0
+    for root, _, files in os.walk(path):
+        for f in files:
+            total += os.path.getsize(os.path.join(root, f))
+    return total
+
+
+def drop_path(path: str) -> None:
+    """Remove a file or folder if present."""
+    if os.path.isdir(path):
+        shutil.rmtree(path)
+    elif os.path.exists(path):
+        os.remove(path)
+
+
+def machine() -> str:
+    """One line about the machine: CPU model, cores, RAM, versions."""
+    model = platform.processor() or "?"
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                model = line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    import numpy
+    import zarr
+
+    return f"{model}, {os.cpu_count()} CPUs, {mem:.0f} GiB RAM; python {platform.python_version()}, numpy {numpy.__version__}, zarr {zarr.__version__}"
+
+
+def table(rows: list[list[str]], header: list[str]) -> str:
+    """A GitHub-flavoured markdown table."""
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    fmt = lambda r: "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    return "\n".join([fmt(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(fmt, rows)])
+
+
+@dataclass
+class Result:
+    """One measured reader or writer path."""
+
+    name: str
+    rows: int
+    times: list[float]
+    note: str = ""
+
+    @property
+    def best(self) -> float:
+        return min(self.times)
+
+    @property
+    def rows_per_s(self) -> float:
+        return self.rows / self.best
+
+    @property
+    def gb_per_s(self) -> float:
+        return self.rows * ROW_BYTES / self.best / 1e9
