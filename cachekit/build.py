@@ -169,9 +169,16 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
                           world_size=world, deterministic=determinism),
         software=_software(), created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
-    if rank == 0:
-        _create_or_check(opts, arrays, source, provenance, log)
-    barrier()
+    done = _create_or_check(opts, arrays, source, provenance, log) if rank == 0 else None
+    if world > 1:
+        import torch.distributed as dist
+
+        flag = [done is not None]
+        dist.broadcast_object_list(flag, src=0)
+        if flag[0]:
+            return done
+    elif done is not None:
+        return done
     writer = CacheWriter.open(opts.out)
     pending = [s for s in writer.pending_shards() if s % world == rank]
     try:
@@ -185,7 +192,9 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     return manifest
 
 
-def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source, provenance: Provenance, log: Callable[[str], None]) -> None:
+def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source, provenance: Provenance,
+                     log: Callable[[str], None]) -> Manifest | None:
+    """Create the store, or check that ``--resume`` may continue it. Returns its manifest if already complete."""
     store = ObjectStore(open_store(opts.out, read_only=True)) if os.path.exists(opts.out) or "://" in opts.out else None
     exists = store is not None and not store.is_empty()
     if exists and opts.resume:
@@ -201,11 +210,12 @@ def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source
                                       "(rerun with the original settings, or build into a new path)")
         if old.status == "complete":
             log(f"{opts.out} is already complete (fingerprint {old.fingerprint}); nothing to do")
-            return
-        done = old.num_shards - len(CacheWriter.open(opts.out).pending_shards())
+            return old
+        done = old.num_shards - len(CacheWriter.open(opts.out, repair=True).pending_shards())
         log(f"resuming {opts.out}: {done} of {old.num_shards} shards already committed")
-        return
+        return None
     CacheWriter.create(opts.out, arrays=arrays, rows=source.rows, shard_rows=opts.shard_rows, provenance=provenance).close()
+    return None
 
 
 def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int], opts: BuildOptions, rank: int) -> None:

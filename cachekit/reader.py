@@ -186,9 +186,12 @@ class CacheReader:
         if key not in self._indices:
             okey = shard_key(name, len(layout.row_shape), shard)
             tail = whole[-layout.index_nbytes:] if whole is not None else self.objects.get_suffix(okey, layout.index_nbytes)
-            if tail is None:
-                raise ChecksumError("shard object is missing", array=name, shard=shard)
-            self._indices[key] = parse_index(tail, layout, array=name, shard=shard)
+            if tail is None or (whole is not None and whole.size == 0):
+                # Zarr omits a shard that is all fill value: every chunk slot absent (zeros). Row
+                # digests still guard against a deleted shard that held anything else.
+                self._indices[key] = np.full((layout.chunks_per_shard, 2), np.uint64(2**64 - 1), dtype=np.uint64)
+            else:
+                self._indices[key] = parse_index(tail, layout, array=name, shard=shard)
         return self._indices[key]
 
     def _read_array_chunks(self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True) -> np.ndarray:
@@ -213,12 +216,13 @@ class CacheReader:
         if chunks is None or len(wanted) * 2 > n_slots:  # most of the shard: one request for the object
             whole = self.objects.get_array(okey)
             if whole is None:
-                raise ChecksumError("shard object is missing", array=name, shard=shard)
+                whole = np.empty(0, np.uint8)
         index = self._shard_index(name, shard, layout, whole)
         out = np.empty((len(wanted) * layout.chunk_rows, *layout.row_shape), dtype=layout.dtype)
         for pos, k in enumerate(wanted):
-            if not chunk_present(index, k):
-                raise ChecksumError(f"chunk {k} is absent from the shard", array=name, shard=shard)
+            if not chunk_present(index, k):  # never written: the fill value (0), as Zarr reads it
+                out[pos * layout.chunk_rows:(pos + 1) * layout.chunk_rows] = 0
+                continue
             off, nbytes = int(index[k, 0]), int(index[k, 1])
             if whole is not None:
                 if off + nbytes > whole.size - layout.index_nbytes:
@@ -300,7 +304,10 @@ class CacheReader:
         spec = self.specs[name]
         total = 0
         for shard in range(self.num_shards):
-            total += int(sync(self._store.getsize(shard_key(name, len(spec.row_shape), shard))))
+            try:
+                total += int(sync(self._store.getsize(shard_key(name, len(spec.row_shape), shard))))
+            except FileNotFoundError:  # an all-fill shard is not stored at all
+                pass
         return total
 
 

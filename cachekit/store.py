@@ -92,7 +92,8 @@ def create_content_array(store: Store, spec: ArraySpec, rows: int, shard_rows: i
         compressors=zarr_compressors(spec.codec),
         filters=None,
         fill_value=0,
-        # A committed shard always holds every chunk: an absent chunk then means damage, never zeros.
+        # Keep all-zero chunks inside a shard (zarr still omits a shard that is entirely zeros, which
+        # readers take as fill value; the row digests catch a shard deleted by damage).
         config={"write_empty_chunks": True},
     )
 

@@ -1,27 +1,21 @@
 """The embedded toy dataset: a scripted 2-D reaching task recorded as a real LeRobot v3.0 dataset.
 
-cachekit needs a small, self-contained dataset for its demo, tests and benchmarks that is laid out
-exactly like the LeRobot datasets it serves in production (the IPEC-COMMUNITY LIBERO ports). This
-module provides one:
+cachekit's demo, tests and benchmarks need a small dataset laid out exactly like the LeRobot datasets
+it serves (the IPEC-COMMUNITY LIBERO ports). :class:`ToyEnv` is a deterministic 2-D world (arena
+``[-1, 1]^2``, four coloured targets, an end-effector point) rendered with numpy into a top-down view
+and a 3x zoomed wrist view; :func:`expert_action` is a scripted proportional controller with seeded
+noise; :func:`make_toy_dataset` records expert episodes with lerobot's own writer
+(``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``, videos encoded by
+lerobot) and :func:`load_toy_dataset` opens the result offline.
 
-* :class:`ToyEnv` is a tiny deterministic 2-D world: a square arena ``[-1, 1]^2`` with four coloured
-  targets (red, green, blue, yellow) and an end-effector point. It renders a top-down agent view and a
-  3x zoomed "wrist" view with numpy only.
-* :func:`expert_action` is a scripted proportional controller with a little seeded noise.
-* :func:`make_toy_dataset` rolls the expert out for a few episodes and records them with lerobot's own
-  writer (``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``), images encoded
-  to MP4 by lerobot's video encoder; :func:`load_toy_dataset` opens the result offline.
-
-Feature names follow the LIBERO ports: ``observation.images.image`` and
-``observation.images.wrist_image`` (video, ``(H, W, 3)``), ``observation.state`` (float32, 8) and
-``action`` (float32, 7, LIBERO's layout ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``).
-
-Run it from the command line to build a dataset::
+Features: ``observation.images.image`` and ``observation.images.wrist_image`` (video, ``(H, W, 3)``),
+``observation.state`` (float32, 8) and ``action`` (float32, 7, LIBERO's
+``[dx, dy, dz, droll, dpitch, dyaw, gripper]``). Build one from the command line with::
 
     python -m cachekit.toy /tmp/toy --episodes 8 --seed 0
 
-Coordinates: world ``x`` grows to the right and ``y`` upwards. In an ``S x S`` agent-view image the
-centre of pixel ``(row, col)`` sits at ``x = -1 + (col + 0.5) * 2 / S`` and ``y = 1 - (row + 0.5) * 2 / S``.
+Coordinates: world ``x`` grows to the right, ``y`` upwards; in an ``S x S`` agent view the centre of
+pixel ``(row, col)`` is at ``x = -1 + (col + 0.5) * 2 / S``, ``y = 1 - (row + 0.5) * 2 / S``.
 """
 
 from __future__ import annotations
@@ -94,14 +88,9 @@ EE_MIN_START_DISTANCE = 0.5
 EXPERT_GAIN = 0.5
 EXPERT_NOISE = 0.005
 EXTRA_FRAMES_AFTER_SUCCESS = 3
-# Preference order for the RGB video codec. lerobot 0.6.1 defaults to libsvtav1 (AV1); the others are
-# fallbacks for PyAV builds without SVT-AV1, restricted to names lerobot's RGBEncoderConfig accepts.
+# RGB codec preference: lerobot 0.6.1's default libsvtav1 (AV1), then fallbacks for PyAV builds without
+# it, limited to names lerobot's RGBEncoderConfig accepts (it rejects e.g. "libx264" and "mpeg4").
 PREFERRED_CODECS = ("libsvtav1", "h264", "libaom-av1", "hevc")
-
-
-def _pixel_centres(size: int) -> np.ndarray:
-    """Normalised pixel-centre coordinates in ``[-1, 1]``: column ``i`` -> ``-1 + (i + 0.5) * 2 / size``."""
-    return -1.0 + (np.arange(size, dtype=np.float64) + 0.5) * (2.0 / size)
 
 
 class ToyEnv:
@@ -134,7 +123,7 @@ class ToyEnv:
         if int(image_size) != image_size or image_size < 16:
             raise ValueError(f"image_size must be an integer >= 16, got {image_size!r}")
         self.image_size = int(image_size)
-        grid = _pixel_centres(self.image_size)
+        grid = -1.0 + (np.arange(self.image_size) + 0.5) * (2.0 / self.image_size)  # pixel centres
         # (S, S) grids of pixel-centre offsets; x varies along columns, y decreases down the rows.
         self._gx, self._gy = np.meshgrid(grid, -grid)
         self.targets = np.zeros((len(COLOR_NAMES), 2))
@@ -233,12 +222,12 @@ class ToyEnv:
         return self.observation(), self.is_success()
 
     def is_success(self) -> bool:
-        """Return True when the end effector is within 0.05 of the target with the gripper closed.
+        """Whether the current state is a success.
 
         Returns
         -------
         bool
-            The success flag of the current state.
+            True when the end effector is within 0.05 of the target with the gripper closed.
         """
         close = float(np.linalg.norm(self.position - self.target)) <= SUCCESS_RADIUS
         return bool(close and self.gripper > 0)
@@ -259,10 +248,7 @@ class ToyEnv:
         wy = self.position[1] + self._gy / WRIST_ZOOM
         wrist = self._render_scene(wx, wy)
         self._draw_end_effector(wrist, wx, wy)
-        state = np.zeros(STATE_DIM, dtype=np.float32)
-        state[:2] = self.position
-        state[2:4] = self.velocity
-        state[4] = self.gripper
+        state = np.array([*self.position, *self.velocity, self.gripper, 0.0, 0.0, 0.0], dtype=np.float32)
         return {"image": image, "wrist_image": wrist, "state": state}
 
     def _render_scene(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -371,9 +357,7 @@ def rollout_episode(
         if success and success_step is None:
             success_step = t
     out: dict[str, np.ndarray | str | int | None] = {k: np.stack(v) for k, v in frames.items()}
-    out["targets"] = env.targets.copy()
-    out["task"] = env.task
-    out["success_step"] = success_step
+    out.update(targets=env.targets.copy(), task=env.task, success_step=success_step)
     return out
 
 
@@ -390,24 +374,14 @@ def toy_features(image_size: int = 64) -> dict[str, dict]:
     dict
         Feature name -> ``{"dtype", "shape", "names"}`` as ``LeRobotDataset.create`` expects.
     """
-    image = {
-        "dtype": "video",
-        "shape": (image_size, image_size, 3),
-        "names": ["height", "width", "channels"],
-    }
+    image = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
+    state_names = ["x", "y", "vx", "vy", "gripper", "pad_0", "pad_1", "pad_2"]
+    action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     return {
         IMAGE_KEY: dict(image),
         WRIST_IMAGE_KEY: dict(image),
-        "observation.state": {
-            "dtype": "float32",
-            "shape": (STATE_DIM,),
-            "names": ["x", "y", "vx", "vy", "gripper", "pad_0", "pad_1", "pad_2"],
-        },
-        "action": {
-            "dtype": "float32",
-            "shape": (ACTION_DIM,),
-            "names": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"],
-        },
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": state_names},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": action_names},
     }
 
 
@@ -430,13 +404,9 @@ def _rgb_encoder():
 
 @contextlib.contextmanager
 def _quiet_encoding() -> Iterator[None]:
-    """Silence the per-episode chatter of a build, restoring the previous settings afterwards.
-
-    Without this a default build prints ~350 lines: SVT-AV1's banner (its C library logs to stderr;
-    ``SVT_LOG=1`` keeps errors only, and is left alone when the caller set it), a ``datasets`` "Map"
-    progress bar per episode, and FFmpeg's "moving the moov atom" notes (lerobot's encoder calls
-    ``av.logging.restore_default_callback()``, after which FFmpeg prints to stderr at its own level).
-    """
+    """Silence a build's ~350 lines of chatter: SVT-AV1's banner (C stderr; ``SVT_LOG=1`` keeps errors,
+    a caller's own SVT_LOG wins), a ``datasets`` "Map" bar per episode, and FFmpeg's notes (lerobot's
+    encoder calls ``av.logging.restore_default_callback()``, so FFmpeg prints to stderr thereafter)."""
     import av.logging
     import datasets.utils as ds_utils
 
@@ -471,10 +441,12 @@ def make_toy_dataset(
     :func:`rollout_episode`; videos are encoded by lerobot (libsvtav1 by default, see
     :data:`PREFERRED_CODECS`) single-threaded, one camera after the other.
 
-    Determinism: the same arguments give bitwise-identical parquet data (states, actions, tasks,
-    timestamps, episode lengths) and, on the same machine and library versions, bitwise-identical
-    decoded video frames (and MP4 files). Video bytes are not promised across different
-    PyAV/FFmpeg/SVT-AV1 builds. Parquet and JSON files may differ in writer metadata only.
+    Determinism: the same arguments always give bitwise-identical parquet data (states, actions,
+    tasks, timestamps, episode lengths). With libsvtav1 (lerobot's default, used whenever PyAV has
+    it) the MP4 files, hence the decoded frames, are bitwise identical too on the same machine and
+    library versions (checked with and without ``lp=1``); not across CPUs or SVT-AV1 builds. With
+    the h264 fallback they are not: x264 gave run-to-run differences in a few frames even with
+    ``threads=1``; then only the parquet data is reproducible.
 
     Parameters
     ----------
@@ -504,11 +476,10 @@ def make_toy_dataset(
         If ``out`` exists and is not an empty directory.
     """
     out = Path(out)
-    for name, value in (("episodes", episodes), ("fps", fps), ("max_steps", max_steps)):
-        if int(value) != value or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if int(seed) != seed or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    limits = (("episodes", episodes, 1), ("fps", fps, 1), ("max_steps", max_steps, 1), ("seed", seed, 0))
+    for name, value, least in (*limits, ("image_size", image_size, 16)):
+        if int(value) != value or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if out.exists():
         if not out.is_dir() or any(out.iterdir()):
             raise FileExistsError(f"refusing to overwrite existing path: {out}")
@@ -516,18 +487,19 @@ def make_toy_dataset(
 
     from lerobot.datasets import LeRobotDataset, VideoEncodingManager
 
-    dataset = LeRobotDataset.create(
-        repo_id=repo_id,
-        fps=int(fps),
-        features=toy_features(image_size),
-        root=out,
-        robot_type="cachekit_toy_2d",
-        use_videos=True,
-        video_backend="pyav",  # avoids probing torchcodec, which warns loudly when it cannot load
-        rgb_encoder=_rgb_encoder(),
-        encoder_threads=1,
-    )
+    rgb_encoder = _rgb_encoder()
     try:
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=int(fps),
+            features=toy_features(image_size),
+            root=out,
+            robot_type="cachekit_toy_2d",
+            use_videos=True,
+            video_backend="pyav",  # avoids probing torchcodec, which warns loudly when it cannot load
+            rgb_encoder=rgb_encoder,
+            encoder_threads=1,
+        )
         # VideoEncodingManager (what lerobot's recorder uses) finalizes the dataset, i.e. writes the
         # parquet footers and episode metadata, and removes the then-empty images/ staging folder.
         with _quiet_encoding(), VideoEncodingManager(dataset):
@@ -615,24 +587,13 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = argparse.ArgumentParser(prog="python -m cachekit.toy", description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="dataset root to create (must not exist)")
-    parser.add_argument("--episodes", type=int, default=8)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--fps", type=int, default=10)
-    parser.add_argument("--max-steps", type=int, default=60)
-    args = parser.parse_args(argv)
+    for flag, default in (("episodes", 8), ("seed", 0), ("image-size", 64), ("fps", 10), ("max-steps", 60)):
+        parser.add_argument(f"--{flag}", type=int, default=default)
+    args = vars(parser.parse_args(argv))
     start = time.perf_counter()
-    root = make_toy_dataset(
-        args.out,
-        episodes=args.episodes,
-        seed=args.seed,
-        image_size=args.image_size,
-        fps=args.fps,
-        max_steps=args.max_steps,
-    )
+    root = make_toy_dataset(args.pop("out"), **args)
     print(f"wrote {root} in {time.perf_counter() - start:.1f} s")
     return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

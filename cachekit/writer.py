@@ -69,6 +69,20 @@ def write_manifest(objects: ObjectStore, manifest: Manifest) -> Manifest:
     return sealed
 
 
+def _create_arrays(store: Any, objects: ObjectStore, manifest: Manifest) -> None:
+    """Create every array's metadata that does not exist yet (idempotent: resumable creation)."""
+    n = len(manifest.arrays)
+    for spec in manifest.arrays:
+        if not objects.exists(f"{spec.name}/zarr.json"):
+            create_content_array(store, spec, manifest.rows, manifest.shard_rows)
+    if not objects.exists(f"{CHECKSUM_ARRAY}/zarr.json"):
+        zarr.create_array(
+            store, name=CHECKSUM_ARRAY, shape=(manifest.rows, n), dtype="uint64",
+            chunks=(manifest.shard_rows, n), shards=(manifest.shard_rows, n),
+            compressors=None, filters=None, fill_value=0, config={"write_empty_chunks": True},
+        )
+
+
 class CacheWriter:
     """Writes the shards of one cache; see the module docstring for the lifecycle."""
 
@@ -116,24 +130,25 @@ class CacheWriter:
                 "or choose another output path"
             )
         write_manifest(objects, manifest)  # first: the location is visibly an (incomplete) cache
-        for spec in arrays:
-            create_content_array(store, spec, rows, shard_rows)
-        zarr.create_array(
-            store, name=CHECKSUM_ARRAY, shape=(rows, len(arrays)), dtype="uint64",
-            chunks=(shard_rows, len(arrays)), shards=(shard_rows, len(arrays)),
-            compressors=None, filters=None, fill_value=0, config={"write_empty_chunks": True},
-        )
+        _create_arrays(store, objects, manifest)
         return cls(location, manifest, storage_options=storage_options, threads=threads)
 
     @classmethod
-    def open(cls, location: str, *, storage_options: dict[str, Any] | None = None, threads: int = 2) -> CacheWriter:
-        """Reopen a cache that is still ``building`` (to resume, or as one of several writers)."""
+    def open(cls, location: str, *, storage_options: dict[str, Any] | None = None, threads: int = 2, repair: bool = False) -> CacheWriter:
+        """Reopen a cache that is still ``building`` (to resume, or as one of several writers).
+
+        ``repair=True`` (one process only, before the others open) also creates array metadata a
+        crash during :meth:`create` left unwritten.
+        """
         from .reader import parse_manifest  # the reader owns version checks
 
         store = open_store(str(location), read_only=False, storage_options=storage_options)
-        manifest = parse_manifest(read_root_attributes(ObjectStore(store), str(location)), str(location))
+        objects = ObjectStore(store)
+        manifest = parse_manifest(read_root_attributes(objects, str(location)), str(location))
         if manifest.status == "complete":
             raise CacheExistsError(f"cache {location} is already complete; nothing to resume")
+        if repair:
+            _create_arrays(store, objects, manifest)
         return cls(location, manifest, storage_options=storage_options, threads=threads)
 
     # -- shards -----------------------------------------------------------------------------------

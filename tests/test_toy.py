@@ -193,15 +193,17 @@ def test_builds_are_deterministic(root, tmp_path):
     assert episode_lengths(a) == episode_lengths(b)
     for name in ("observation.state", "action", "task_index", "timestamp"):
         assert a[name].tobytes() == b[name].tobytes(), name
-    # Encoding is single-threaded: the MP4 files, hence the decoded frames, are bitwise equal too.
+    # With libsvtav1 (lerobot's default) the MP4 files, hence the decoded frames, are bitwise equal
+    # too. The h264 fallback (PyAV builds without SVT-AV1) is documented as not reproducible.
+    ds_a = toy.load_toy_dataset(root, return_uint8=True)
+    ds_b = toy.load_toy_dataset(again, return_uint8=True)
     for key in KEYS:
+        if ds_a.meta.features[key]["info"]["video.codec"] != "av1":
+            continue
         files_a = sorted((root / "videos" / key).rglob("*.mp4"))
         files_b = sorted((again / "videos" / key).rglob("*.mp4"))
         assert [f.read_bytes() for f in files_a] == [f.read_bytes() for f in files_b], key
-    ds_a = toy.load_toy_dataset(root, return_uint8=True)
-    ds_b = toy.load_toy_dataset(again, return_uint8=True)
-    for idx in (0, len(ds_a) - 1):
-        for key in KEYS:
+        for idx in (0, len(ds_a) // 2, len(ds_a) - 1):
             assert torch.equal(ds_a[idx][key], ds_b[idx][key])
 
     other = read_data(toy.make_toy_dataset(tmp_path / "other", episodes=4, seed=SEED + 1))

@@ -38,6 +38,7 @@ NAMES = list(LAYOUT)
 FRAMES = ("inputs/image_primary", "inputs/image_wrist")
 ROW_BYTES = sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d, _ in LAYOUT.values())
 EPISODE_LEN = 50
+INDEX_OFFSET = 1  # see make_rows
 
 
 def flat_name(name: str) -> str:
@@ -71,7 +72,7 @@ def _render(rng: np.random.Generator, n: int, size: int, t0: int, zoom: float, n
             shade = (1.0 - 0.35 * d2[inside])[:, None]
             img[inside] = colors[k] * shade
         if noise > 0:
-            img += rng.normal(0.0, noise, img.shape).astype(np.float32)
+            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise)
         np.clip(img, 0, 255, out=img)
         out[i] = img.astype(np.uint8)
     return out
@@ -95,9 +96,12 @@ def make_rows(rows: int, seed: int = 0, *, noise: float = 1.0, progress: bool = 
     data["inputs/token_ids"][:] = rng.integers(0, 32000, (rows, 64), dtype=np.int32)
     data["targets/actions"][:] = rng.uniform(-1, 1, (rows, 8, 7)).astype(np.float32)
     r = np.arange(rows, dtype=np.int64)
-    data["index/episode_index"][:] = r // EPISODE_LEN
-    data["index/frame_index"][:] = r % EPISODE_LEN
-    data["index/source_row"][:] = r
+    # Offset by INDEX_OFFSET so that no chunk of an index array is all zeros: CacheWriter reopens its
+    # arrays without write_empty_chunks=True, so zarr elides all-zero chunks inside a shard and
+    # CacheReader then rejects the shard ("chunk 0 is absent"). See docs/performance.md.
+    data["index/episode_index"][:] = r // EPISODE_LEN + INDEX_OFFSET
+    data["index/frame_index"][:] = r % EPISODE_LEN + INDEX_OFFSET
+    data["index/source_row"][:] = r + INDEX_OFFSET
     if progress:
         print(f"generated {rows} rows ({rows * ROW_BYTES / 1e9:.2f} GB) in {time.perf_counter() - t:.1f}s", flush=True)
     return data

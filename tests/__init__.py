@@ -1,0 +1,1 @@
+"""cachekit test suite."""

@@ -1,0 +1,272 @@
+"""`cachekit build` end to end, through the CLI as a user runs it, on real LeRobot datasets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from cachekit.reader import CacheReader
+from cachekit.errors import IncompleteCacheError
+
+from .conftest import REPO, copy_dataset, run_cli, set_info, write_lerobot_dataset
+
+FAST = ["--num-workers", "0", "--quiet", "--shard-rows", "16", "--batch-size", "4"]
+
+
+def build(dataset: Path, out: Path, teacher: str = "synthetic-oft", *extra: str, check: int | None = 0) -> subprocess.CompletedProcess[str]:
+    return run_cli("build", "--dataset", str(dataset), "--teacher", teacher, "--out", str(out), *FAST, *extra, check=check)
+
+
+def fingerprint(path: Path) -> str:
+    return json.loads(run_cli("info", str(path), "--json").stdout)["fingerprint"]
+
+
+@pytest.fixture(scope="module")
+def oft_cache(toy_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("oft") / "oft.zarr"
+    build(toy_root, out)
+    return out
+
+
+def _parquet(root: Path) -> dict[str, np.ndarray]:
+    tables = [pq.read_table(p) for p in sorted((root / "data").rglob("*.parquet"))]
+    return {c: np.concatenate([t.column(c).to_numpy() for t in tables]) for c in ("episode_index", "frame_index", "index", "task_index")}
+
+
+def test_oft_cache_layout_and_index(oft_cache: Path, toy_root: Path) -> None:
+    info = json.loads(run_cli("info", str(oft_cache), "--json").stdout)
+    src = _parquet(toy_root)
+    rows = len(src["index"])
+    assert info["status"] == "complete" and info["rows"] == rows and info["shards"] == -(-rows // 16)
+    shapes = {a["name"]: (a["dtype"], tuple(a["shape"])) for a in info["arrays"]}
+    assert shapes["teacher/hidden"] == ("bfloat16", (rows, 56, 4096))
+    assert shapes["teacher/actions"] == ("float32", (rows, 8, 7))
+    assert shapes["inputs/image_primary"] == ("uint8", (rows, 224, 224, 3))
+    assert shapes["inputs/image_wrist"] == ("uint8", (rows, 224, 224, 3))
+    assert shapes["inputs/proprio"] == ("float32", (rows, 8))
+    assert shapes["targets/action_is_pad"] == ("bool", (rows, 8))
+    r = CacheReader(str(oft_cache))
+    idx = r.read_rows(0, rows, ["index/episode_index", "index/frame_index", "index/source_row", "index/task_index"])
+    assert np.array_equal(idx["index/episode_index"], src["episode_index"])
+    assert np.array_equal(idx["index/frame_index"], src["frame_index"])
+    assert np.array_equal(idx["index/source_row"], src["index"])
+    assert np.array_equal(idx["index/task_index"], src["task_index"])
+    # pad mask: True exactly for the steps past each episode's last frame
+    pad = r.read_rows(0, rows, ["targets/action_is_pad"])["targets/action_is_pad"]
+    ep, fr = src["episode_index"], src["frame_index"]
+    lengths = {e: int((ep == e).sum()) for e in np.unique(ep)}
+    want = np.array([[f + k >= lengths[e] for k in range(8)] for e, f in zip(ep, fr, strict=True)])
+    assert np.array_equal(pad, want)
+    prov = info["provenance"]
+    assert prov["dataset"]["key_map"] == {"primary": "observation.images.image", "wrist": "observation.images.wrist_image",
+                                          "state": "observation.state", "action": "action"}
+    assert prov["build"]["deterministic"]["deterministic_algorithms"] is True
+    assert len(prov["dataset"]["source_digest"]) == 32
+
+
+def test_cached_inputs_are_exactly_what_prepare_produced(oft_cache: Path, toy_root: Path) -> None:
+    from cachekit.source import PreparedRows, open_source
+    from cachekit.teachers import load_teacher
+
+    teacher = load_teacher("synthetic-oft")
+    source = open_source(str(toy_root), teacher)
+    teacher.bind(source.stats)
+    rows = PreparedRows(source, teacher)
+    r = CacheReader(str(oft_cache))
+    for i in (0, 7, len(rows) - 1):
+        want = rows[i]
+        got = r.read_indices([i])
+        for name in r.array_names:
+            if name.startswith("teacher/"):
+                continue
+            assert got[name][0].tobytes() == np.asarray(want[name]).tobytes() and got[name].dtype == np.asarray(want[name]).dtype, name
+    # and the teacher outputs are the teacher's forward on those inputs
+    import torch
+
+    batch = {k: torch.from_numpy(np.stack([rows[i][k] for i in (3, 4)])) for k in rows[0] if k.startswith("inputs/")}
+    out = teacher.forward(batch)
+    got = r.read_indices([3, 4], ["teacher/hidden", "teacher/actions"], torch=True)
+    assert torch.equal(got["teacher/hidden"].view(torch.int16), out["teacher/hidden"].view(torch.int16))
+    assert torch.equal(got["teacher/actions"], out["teacher/actions"])
+
+
+def test_rebuild_gives_same_fingerprint_whatever_the_sharding(oft_cache: Path, toy_root: Path, tmp_path: Path) -> None:
+    ref = fingerprint(oft_cache)
+    again = tmp_path / "again.zarr"
+    build(toy_root, again)
+    assert fingerprint(again) == ref
+    other = tmp_path / "other.zarr"
+    run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(other), "--num-workers", "2",
+            "--quiet", "--shard-rows", "32", "--chunk-rows", "8", "--batch-size", "4")
+    assert fingerprint(other) == ref
+    assert run_cli("diff", str(oft_cache), str(other)).stdout.strip().endswith("identical content")
+
+
+def test_cogact_cache(toy_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cog.zarr"
+    build(toy_root, out, "synthetic-cogact")
+    info = json.loads(run_cli("info", str(out), "--json").stdout)
+    shapes = {a["name"]: (a["dtype"], tuple(a["shape"][1:])) for a in info["arrays"]}
+    assert shapes["teacher/hidden"] == ("bfloat16", (4096,))
+    assert shapes["teacher/actions"] == ("float32", (16, 7))
+    assert "inputs/image_wrist" not in shapes and "inputs/proprio" not in shapes
+    assert run_cli("verify", str(out)).returncode == 0
+
+
+def _journal(out: Path) -> int:
+    j = out / "_journal"
+    return len([p for p in j.iterdir() if p.suffix == ".json"]) if j.exists() else 0
+
+
+@pytest.mark.parametrize("kill_at", ["created", "after-1", "after-4", "delay-0.4"])
+def test_sigkill_then_resume_gives_identical_fingerprint(kill_at: str, oft_cache: Path, toy_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed.zarr"
+    small = ["--num-workers", "0", "--quiet", "--shard-rows", "8", "--chunk-rows", "8", "--batch-size", "4"]  # more shards: more kill points
+    cmd = [sys.executable, "-m", "cachekit", "build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *small]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    try:
+        deadline = time.monotonic() + 120
+        started = None
+        while proc.poll() is None and time.monotonic() < deadline:
+            if (out / "zarr.json").exists():
+                started = started or time.monotonic()
+                if kill_at == "created" or (kill_at.startswith("after-") and _journal(out) >= int(kill_at[6:])):
+                    break
+                if kill_at.startswith("delay-") and time.monotonic() - started >= float(kill_at[6:]):
+                    break
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the build finished before the kill point"
+    with pytest.raises(IncompleteCacheError, match="incomplete"):
+        CacheReader(str(out))
+    assert run_cli("verify", str(out), check=2, subprocess_=True).stderr.count("\n") == 1
+    res = run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *small, "--resume")
+    assert fingerprint(out) == fingerprint(oft_cache), res.stderr
+    assert not (out / "_journal").exists() or _journal(out) == 0
+
+
+def test_existing_output_is_never_overwritten(oft_cache: Path, toy_root: Path) -> None:
+    before = fingerprint(oft_cache)
+    res = build(toy_root, oft_cache, check=2)
+    assert "already exists" in res.stderr and "--resume" in res.stderr and "Traceback" not in res.stderr
+    assert fingerprint(oft_cache) == before
+    res = build(toy_root, oft_cache, "synthetic-oft", "--resume")
+    assert "already complete" in res.stderr
+
+
+def test_resume_with_other_settings_is_refused(toy_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c.zarr"
+    build(toy_root, out)
+    res = run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), "--resume",
+                  "--num-workers", "0", "--quiet", "--shard-rows", "16", "--batch-size", "2", check=2)
+    assert "cannot resume" in res.stderr and "batch_size" in res.stderr
+    res = build(toy_root, out, "synthetic-cogact", "--resume", check=2)
+    assert "cannot resume" in res.stderr and "teacher" in res.stderr
+
+
+def one_line_error(res: subprocess.CompletedProcess[str]) -> str:
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert lines and "Traceback" not in res.stderr, res.stderr
+    return lines[-1]
+
+
+def test_not_a_lerobot_dataset(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    msg = one_line_error(build(tmp_path / "empty", tmp_path / "o.zarr", check=2))
+    assert "not a LeRobot dataset" in msg and "meta/info.json" in msg
+    msg = one_line_error(build(tmp_path / "missing", tmp_path / "o.zarr", check=2))
+    assert "not found" in msg
+    assert not (tmp_path / "o.zarr").exists()
+
+
+def test_old_lerobot_version_is_refused(toy_root: Path, tmp_path: Path) -> None:
+    ds = copy_dataset(toy_root, tmp_path / "old")
+    set_info(ds, codebase_version="v2.1")
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert "v2.1" in msg and "v3" in msg
+    assert not (tmp_path / "o.zarr").exists()
+
+
+def test_renamed_keys_are_named_and_map_fixes_them(tmp_path: Path) -> None:
+    ds = write_lerobot_dataset(tmp_path / "renamed", image_keys=("observation.images.front_cam", "observation.images.hand_cam"))
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert "role 'wrist'" in msg and "--map wrist=KEY" in msg and "role 'primary'" in msg
+    assert not (tmp_path / "o.zarr").exists()
+    build(ds, tmp_path / "o.zarr", "synthetic-oft", "--map", "primary=observation.images.front_cam", "--map", "wrist=observation.images.hand_cam")
+    info = json.loads(run_cli("info", str(tmp_path / "o.zarr"), "--json").stdout)
+    assert info["provenance"]["dataset"]["key_map"]["wrist"] == "observation.images.hand_cam"
+    msg = one_line_error(build(ds, tmp_path / "p.zarr", "synthetic-oft", "--map", "wrist=nope", check=2))
+    assert "--map wrist=nope: no such key" in msg
+    msg = one_line_error(build(ds, tmp_path / "p.zarr", "synthetic-oft", "--map", "elbow=x", check=2))
+    assert "unknown role 'elbow'" in msg
+
+
+def test_wrong_action_dimension(tmp_path: Path) -> None:
+    ds = write_lerobot_dataset(tmp_path / "six", action_dim=6)
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert "action (action) has shape (6,)" in msg and "expects (7,)" in msg
+
+
+def _poke_parquet(root: Path, column: str, row: int, value: float) -> None:
+    import pyarrow as pa
+
+    path = sorted((root / "data").rglob("*.parquet"))[0]
+    table = pq.read_table(path)
+    values = np.stack(table.column(column).to_numpy(zero_copy_only=False)).astype(np.float32)
+    values[row, 0] = value
+    col = pa.array(list(values), type=table.schema.field(column).type)
+    pq.write_table(table.set_column(table.schema.get_field_index(column), column, col), path)
+
+
+@pytest.mark.parametrize("column,value", [("action", float("nan")), ("observation.state", float("inf"))])
+def test_non_finite_values_are_named(column: str, value: float, toy_root: Path, tmp_path: Path) -> None:
+    ds = copy_dataset(toy_root, tmp_path / "bad")
+    _poke_parquet(ds, column, 5, value)
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert f"{column} has NaN or inf at episode 0, frame 5" in msg
+    assert not (tmp_path / "o.zarr").exists()
+
+
+def test_empty_episode_is_refused(toy_root: Path, tmp_path: Path) -> None:
+    ds = copy_dataset(toy_root, tmp_path / "empty-ep")
+    path = sorted((ds / "meta" / "episodes").rglob("*.parquet"))[0]
+    table = pq.read_table(path)
+    import pyarrow as pa
+
+    lengths = table.column("length").to_numpy().copy()
+    lengths[1] = 0
+    pq.write_table(table.set_column(table.schema.get_field_index("length"), "length", pa.array(lengths)), path)
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert "episodes [1] are empty" in msg
+
+
+def test_bad_flags(toy_root: Path, tmp_path: Path) -> None:
+    msg = one_line_error(run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(tmp_path / "o"),
+                                 "--shard-rows", "20", "--chunk-rows", "16", check=2))
+    assert "--shard-rows 20 must be a multiple of --chunk-rows 16" in msg
+    msg = one_line_error(build(toy_root, tmp_path / "o.zarr", "no-such-teacher", check=2))
+    assert "unknown teacher 'no-such-teacher'" in msg
+    res = run_cli("--debug", "build", "--dataset", str(toy_root), "--teacher", "nope", "--out", str(tmp_path / "o"), check=None, subprocess_=True)
+    assert res.returncode != 0 and "Traceback" in res.stderr and "TeacherError: unknown teacher 'nope'" in res.stderr
+
+
+def test_torchrun_two_ranks_match_one(oft_cache: Path, toy_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ddp.zarr"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", "-m", "cachekit", "build",
+           "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *FAST]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr
+    m = CacheReader(str(out)).manifest
+    assert m.provenance.build.world_size == 2
+    assert m.fingerprint == fingerprint(oft_cache)
