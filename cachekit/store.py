@@ -60,6 +60,10 @@ def open_store(location: str | os.PathLike[str], *, read_only: bool, storage_opt
     loc = str(location)
     if not is_url(loc):
         return LocalStore(Path(loc), read_only=read_only)
+    if loc.startswith("file://") and not read_only:
+        # Writes to local disk always go through LocalStore: temporary file + rename, so an object
+        # is never half-written. Reads of file:// URLs use fsspec like any other URL.
+        return LocalStore(Path(loc[len("file://"):]), read_only=False)
     return FsspecStore.from_url(loc, read_only=read_only, storage_options=storage_options or {})
 
 
@@ -148,8 +152,11 @@ class ObjectStore:
         return sorted(sync(_collect()))
 
     def is_empty(self) -> bool:
-        """True when the store holds no object at all."""
-        return bool(sync(self.store.is_empty("")))
+        """True when the store holds no object at all (or does not exist yet)."""
+        try:
+            return bool(sync(self.store.is_empty("")))
+        except FileNotFoundError:
+            return True
 
     def get_json(self, key: str) -> Any:
         """A JSON object, or None when absent."""

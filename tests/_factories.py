@@ -36,6 +36,7 @@ __all__ = [
     "make_specs",
     "random_arrays",
     "random_values",
+    "shard_data",
     "source_digest",
     "write_cache",
     "write_shards_in_process",

@@ -36,7 +36,8 @@ from cachekit.errors import (
     UnknownArrayError,
 )
 from cachekit.reader import CacheReader
-from cachekit.schemas import DTYPES, FORMAT_VERSION, CodecSpec
+from cachekit.schemas import DTYPES, FORMAT_VERSION
+from cachekit.verify import verify
 from cachekit.writer import CacheWriter
 
 from ._factories import (
@@ -131,7 +132,7 @@ def build_from_layout(path: Path, layout: dict) -> dict[str, np.ndarray]:
     return data
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layout=cache_layouts(), draws=st.data())
 def test_round_trip_is_bitwise(tmp_path_factory: pytest.TempPathFactory, layout: dict, draws: st.DataObject) -> None:
     path = tmp_path_factory.mktemp("rt") / "cache.zarr"
@@ -168,6 +169,9 @@ def test_round_trip_is_bitwise(tmp_path_factory: pytest.TempPathFactory, layout:
         assert t.dtype == TORCH_DTYPES[r.specs[name].dtype], name
         assert tuple(t.shape) == want[idx].shape
         assert np.array_equal(torch_bytes(t), as_bytes(want[idx])), f"{name}: torch bytes differ"
+
+    report = verify(str(path), workers=2)  # and no false alarm on any valid cache
+    assert report.ok and report.problems == [] and report.recomputed_fingerprint == r.fingerprint
 
 
 @pytest.mark.parametrize("codec", CODEC_NAMES)
@@ -214,6 +218,7 @@ def test_all_zero_shards_round_trip(tmp_path: Path) -> None:
     out = r.read_indices([19, 17, 0, 9])
     for name, want in data.items():
         assert_bitwise(out[name], want[[19, 17, 0, 9]], name)
+    assert verify(str(tmp_path / "z.zarr")).ok
 
 
 # -- fingerprints -------------------------------------------------------------------------------
@@ -537,6 +542,14 @@ def test_create_on_non_empty_path(tmp_path: Path, writer_data) -> None:
         create_writer(tmp_path / "c.zarr", writer_data, shard_rows=16, chunk_rows=8)
     with pytest.raises(CacheExistsError, match="already complete"):
         CacheWriter.open(str(tmp_path / "c.zarr"))
+
+
+def test_create_on_an_existing_file_is_cache_exists(tmp_path: Path, writer_data) -> None:
+    """An existing file is a non-empty output path too: CacheExistsError, and the file is untouched."""
+    (tmp_path / "out.zarr").write_text("precious")
+    with pytest.raises(CacheExistsError):
+        create_writer(tmp_path / "out.zarr", writer_data, shard_rows=16, chunk_rows=8)
+    assert (tmp_path / "out.zarr").read_text() == "precious"
 
 
 def test_create_on_empty_directory_is_allowed(tmp_path: Path, writer_data) -> None:

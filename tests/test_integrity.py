@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -271,14 +272,15 @@ def test_verify_of_an_empty_cache(tmp_path: Path) -> None:
 
 # -- the CLI ----------------------------------------------------------------------------------------
 
-def no_traceback(proc) -> None:
+def no_traceback(proc: subprocess.CompletedProcess[str]) -> None:
     assert "Traceback" not in proc.stdout + proc.stderr, proc.stderr
 
 
 def test_cli_verify_intact(pristine) -> None:
     path, _ = pristine
-    proc = run_cli("verify", str(path), "--workers", "2", check=0)
+    proc = run_cli("verify", str(path), "--workers", "2", check=0, subprocess_=True)  # python -m cachekit
     no_traceback(proc)
+    assert proc.stderr == ""
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("verify OK:") and "4 shards x 5 arrays" in lines[0]
     rep = json.loads(run_cli("verify", str(path), "--json", check=0).stdout)
@@ -290,8 +292,9 @@ def test_cli_verify_corrupted(cache) -> None:
     path, data = cache
     flip(path, shard_object("teacher/hidden", 1), damage_position(path, shard_object("teacher/hidden", 1), "chunk", data))
     flip(path, shard_object("inputs/image", 3), damage_position(path, shard_object("inputs/image", 3), "index", data))
-    proc = run_cli("verify", str(path), check=1)
+    proc = run_cli("verify", str(path), check=1, subprocess_=True)  # python -m cachekit
     no_traceback(proc)
+    assert proc.stderr == ""
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 3, proc.stdout  # one line per problem, then the verdict
     assert lines[0].startswith("teacher/hidden shard 1: checksum:")
@@ -316,7 +319,7 @@ def test_cli_verify_not_a_cache(tmp_path: Path, target: str) -> None:
     path = tmp_path / "not-a-cache"
     if target == "empty-dir":
         path.mkdir()
-    proc = run_cli("verify", str(path), check=2)
+    proc = run_cli("verify", str(path), check=2, subprocess_=(target == "empty-dir"))  # python -m cachekit
     no_traceback(proc)
     assert proc.stdout == ""
     err = proc.stderr.strip().splitlines()
@@ -335,22 +338,28 @@ def test_cli_diff_same_content_other_storage(pristine, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "name, row, flat",
-    [("inputs/image", 37, 50), ("teacher/hidden", 9, 5)],
-    ids=["uint8-blosc", "bf16"],
+    "name, row, flat, base",
+    [("inputs/image", 37, 50, None), ("teacher/hidden", 9, 5, None), ("index/frame", 20, 0, 2**60)],
+    ids=["uint8-blosc", "bf16", "int64-beyond-2**53"],
 )
-def test_cli_diff_one_changed_byte(pristine, tmp_path: Path, name: str, row: int, flat: int) -> None:
+def test_cli_diff_one_changed_byte(pristine, tmp_path: Path, name: str, row: int, flat: int, base: int | None) -> None:
+    """One byte of one element differs: diff names the array, the shard, the row and the exact
+    |difference| (for integers too: int64 values such as nanosecond timestamps exceed 2**53)."""
     path, data = pristine
-    changed = dict(data)
+    layout = dict(shard_rows=S, chunk_rows=CHUNK_ROWS, codecs={n: CODECS[c] for n, c in CODEC_OF.items()})
+    if base is not None:  # large values in both caches
+        data = {**data, name: (base + np.arange(ROWS)).astype(data[name].dtype)}
+        path = tmp_path / "base.zarr"
+        write_cache(path, data, **layout)
     arr = data[name].copy()
-    element = arr[row].reshape(-1)
+    element = arr[row:row + 1].reshape(-1)  # a view of the row's elements
     element.view(np.uint8)[flat * arr.itemsize] ^= 0x10  # one byte of one element
-    old, new = data[name][row].reshape(-1)[flat], element[flat]
-    want_diff = abs(float(new) - float(old))
+    old, new = data[name][row:row + 1].reshape(-1)[flat], element[flat]
+    exact = np.issubdtype(arr.dtype, np.integer)
+    want_diff = abs(int(new) - int(old)) if exact else abs(float(new) - float(old))
     assert want_diff > 0 and np.count_nonzero(as_bytes(arr) != as_bytes(data[name])) == 1
-    changed[name] = arr
     other = tmp_path / "changed.zarr"
-    write_cache(other, changed, shard_rows=S, chunk_rows=CHUNK_ROWS, codecs={n: CODECS[c] for n, c in CODEC_OF.items()})
+    write_cache(other, {**data, name: arr}, **layout)
     proc = run_cli("diff", str(path), str(other), "--json", check=1)
     no_traceback(proc)
     rep = json.loads(proc.stdout)
@@ -362,4 +371,4 @@ def test_cli_diff_one_changed_byte(pristine, tmp_path: Path, name: str, row: int
     assert d["differing_rows"] == 1
     assert d["differing_shards"] == [row // S]
     assert d["first_rows"] == [row]
-    assert d["max_abs_diff"] == want_diff
+    assert d["max_abs_diff"] == want_diff, f"max |diff| {d['max_abs_diff']}, introduced {want_diff}"
