@@ -74,6 +74,8 @@ def cmd_verify(a: argparse.Namespace) -> int:
     """Check integrity: every row digest and fingerprint."""
     from .verify import verify
 
+    if a.recompute is not None:
+        return _recompute(a)
     rep = verify(a.cache, workers=a.workers)
     lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
     status = "OK" if rep.ok else "FAILED"
@@ -81,6 +83,30 @@ def cmd_verify(a: argparse.Namespace) -> int:
                       f"fingerprint {rep.recomputed_fingerprint or '(not recomputed)'}"
                       + ("" if rep.ok or not rep.recomputed_fingerprint else f" (manifest says {rep.fingerprint})")])
     _emit(rep.to_json(), a.json, text)
+    return 0 if rep.ok else 1
+
+
+def _recompute(a: argparse.Namespace) -> int:
+    from .errors import ConfigError
+    from .recompute import recompute
+
+    if not a.teacher:
+        raise ConfigError("--recompute needs --teacher (the checkpoint directory or name the cache was built with)")
+    if a.recompute == "all":
+        count = None
+    else:
+        try:
+            count = int(a.recompute)
+        except ValueError:
+            raise ConfigError(f"--recompute takes a number of shards or 'all', got {a.recompute!r}") from None
+    rep = recompute(a.cache, a.teacher, shards=count, seed=a.seed, tolerance_ulps=a.tolerance, force=a.force)
+    lines = [f"{r.array}: {r.differing} of {r.elements} elements differ ({r.fraction_differing:.2%}), "
+             f"max {r.max_ulps} ulps, max |diff| {r.max_abs_diff:g}" for r in rep.arrays]
+    status = "OK" if rep.ok else "FAILED"
+    tol = "bitwise" if rep.tolerance_ulps == 0 else f"within {rep.tolerance_ulps} ulps"
+    lines.append(f"recompute {status} ({tol}): {len(rep.shards)} shard(s) {rep.shards[:10]} of {rep.location} with {rep.teacher}"
+                 + (" (forced: teacher digests differ)" if rep.forced else ""))
+    _emit(rep.to_json(), a.json, "\n".join(lines))
     return 0 if rep.ok else 1
 
 
@@ -145,6 +171,13 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("cache", help="cache path or fsspec URL")
     v.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel shard checks (default: CPU count)")
     v.add_argument("--json", action="store_true", help="print JSON")
+    v.add_argument("--recompute", nargs="?", const="all", metavar="N|all",
+                   help="rerun --teacher on N sampled shards (or all) from the cached inputs and compare its outputs")
+    v.add_argument("--teacher", help="with --recompute: the teacher (name or checkpoint directory) the cache was built with")
+    v.add_argument("--tolerance", type=int, default=0, metavar="ULPS",
+                   help="with --recompute: accept differences up to this many ulps (default 0: bitwise)")
+    v.add_argument("--seed", type=int, default=0, help="with --recompute: seed of the shard sample (default 0)")
+    v.add_argument("--force", action="store_true", help="with --recompute: compare even if the teacher's digests differ from the manifest")
     v.set_defaults(func=cmd_verify)
 
     d = sub.add_parser("diff", help="compare two caches by content (exit 1 when they differ)")

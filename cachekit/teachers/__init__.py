@@ -18,9 +18,12 @@ TEACHERS = {
 
 
 def load_teacher(name_or_dir: str) -> Teacher:
-    """A teacher by built-in name, or from an HF-style checkpoint directory."""
+    """A teacher by built-in name (``synthetic-oft``, ``synthetic-oft@SEED``, ...), or from a checkpoint directory."""
     if name_or_dir in TEACHERS:
         return TEACHERS[name_or_dir]()
+    family, sep, seed = name_or_dir.partition("@")  # synthetic-oft@7: the same teacher with another seed
+    if sep and family in ("synthetic-oft", "synthetic-cogact") and seed.isdigit():
+        return SyntheticTeacher(family.split("-", 1)[1], seed=int(seed))
     path = Path(name_or_dir)
     if path.is_dir():
         if not (path / "config.json").is_file():

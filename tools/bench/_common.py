@@ -164,18 +164,23 @@ def write_cachekit(path: str, data: dict[str, np.ndarray], spec_list: list[Any],
 # -- timing and output ----------------------------------------------------------------------------
 
 
-def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[list[float], Any]:
-    """Run ``fn`` ``warmup`` times untimed, then ``repeats`` times timed; (seconds list, last result)."""
+def timed(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> tuple[list[float], list[float], Any]:
+    """Run ``fn`` ``warmup`` times untimed, then ``repeats`` times timed.
+
+    Returns (wall seconds per run, process CPU seconds per run -- all threads --, last result).
+    """
     res = None
     for _ in range(warmup):
         res = fn()
-    times = []
+    walls, cpus = [], []
     for _ in range(repeats):
         gc.collect()
+        c = time.process_time()
         t = time.perf_counter()
         res = fn()
-        times.append(time.perf_counter() - t)
-    return times, res
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return walls, cpus, res
 
 
 def du(path: str) -> int:
@@ -229,6 +234,12 @@ class Result:
     rows: int
     times: list[float]
     note: str = ""
+    cpu: list[float] | None = None  # process CPU seconds per run, when measured
+
+    @property
+    def best_cpu(self) -> float | None:
+        """CPU seconds of the fastest run."""
+        return None if not self.cpu else self.cpu[self.times.index(self.best)]
 
     @property
     def best(self) -> float:

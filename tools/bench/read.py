@@ -320,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", type=int, default=2000, help="rows to write and read (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard / batch (default 256)")
     ap.add_argument("--chunk-rows", type=int, default=16, help="cachekit rows per chunk (default 16)")
-    ap.add_argument("--repeats", type=int, default=2, help="timed passes per reader after one warm-up; best is reported")
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes per reader after one warm-up; best is reported")
     ap.add_argument("--variants", default="none,lz4,zstd", help="cachekit codec variants (none,lz4,zstd)")
     ap.add_argument("--only", default="", help="comma list of reader names to run (default: all)")
     ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels (default 1.0)")
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"not enough disk under {work}: need ~{need / 1e9:.1f} GB, {free / 1e9:.1f} GB free (use --rows or --workdir)")
         return 2
 
-    print(f"machine: {C.machine()}")
+    print(f"machine: {C.machine()}; load average {os.getloadavg()[0]:.2f}")
     print(f"rows {a.rows} x {C.ROW_BYTES} B ({a.rows * C.ROW_BYTES / 1e9:.2f} GB), shard {a.shard_rows} rows, chunk {a.chunk_rows} rows, "
           f"best of {a.repeats} after 1 warm-up, frame noise {a.frame_noise}", flush=True)
     data = C.make_rows(a.rows, a.seed, noise=a.frame_noise)
@@ -400,10 +400,10 @@ def main(argv: list[str] | None = None) -> int:
             fn = pass_hf(ensure("hf"), a.rows, a.shard_rows, native=name == "hf-native")
         else:
             raise SystemExit(f"unknown reader {name}")
-        times, probe = C.timed(fn, a.repeats)
+        times, cpus, probe = C.timed(fn, a.repeats)
         probe.check(name, ref)
         note = "delivers int64 for integer columns" if name == "hf" else ""
-        results[name] = C.Result(name, a.rows, times, note)
+        results[name] = C.Result(name, a.rows, times, note, cpus)
         print(f"  {name:18s} {results[name].rows_per_s:8.0f} rows/s {results[name].gb_per_s:6.2f} GB/s  "
               f"passes {', '.join(f'{t:.2f}s' for t in times)}  (delivered {probe.nbytes / a.rows / 1e3:.0f} KB/row)", flush=True)
         if a.profile == name:
@@ -421,8 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"## Sequential read, {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, chunk {a.chunk_rows}, one process, warm page cache")
     print(C.table(
-        [[r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", r.note] for r in results.values()],
-        ["reader", "rows/s", "GB/s", "best pass s", "note"],
+        [[r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{r.best_cpu:.2f}", r.note] for r in results.values()],
+        ["reader", "rows/s", "GB/s", "best pass s", "CPU s (all threads)", "note"],
     ))
 
     sizes = []
@@ -440,6 +440,18 @@ def main(argv: list[str] | None = None) -> int:
         print()
         print("## Stored size (logical bytes / stored bytes; >1 means it compresses)")
         print(C.table(sizes, ["variant", "teacher/hidden", "image_primary", "image_wrist", "whole store"]))
+
+    if "lz4" in variants:
+        from numcodecs import Blosc, Zstd
+
+        comp = []
+        for noise in (0.0, 0.5, 1.0, 2.0):
+            frames = C._render(np.random.default_rng(a.seed), a.chunk_rows, 224, 0, 1.0, noise)
+            raw = frames.tobytes()
+            comp.append([f"{noise:g}", *(f"{len(raw) / len(c.encode(raw)):.2f}x" for c in (Blosc("lz4", 5, Blosc.NOSHUFFLE), Blosc("lz4", 5, Blosc.SHUFFLE), Zstd(3)))])
+        print()
+        print(f"## Frame compressibility vs sensor noise (one {a.chunk_rows}-row chunk of image_primary; this run used {a.frame_noise:g})")
+        print(C.table(comp, ["noise std", "blosc-lz4 5, no shuffle", "blosc-lz4 5, byte shuffle", "zstd 3"]))
 
     def rps(n: str) -> float | None:
         return results[n].rows_per_s if n in results else None
@@ -469,6 +481,7 @@ def main(argv: list[str] | None = None) -> int:
         print("## Ratios (rows/s over rows/s)")
         print(C.table(lines, ["ratio", "value", "target", "status"]))
 
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
     if not a.keep:
         C.drop_path(work)
     return 0

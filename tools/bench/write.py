@@ -34,11 +34,13 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import os
 import pstats
 import shutil
 import sys
+import time
 import warnings
 from collections.abc import Callable
 
@@ -61,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", type=int, default=2000, help="rows to write (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256)")
     ap.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk (default 16)")
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs per path; best is reported")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per path; best is reported")
     ap.add_argument("--threads", type=int, default=2, help="CacheWriter threads (default 2, the writer's default)")
     ap.add_argument("--variants", default="none", help="codec variants (none,lz4,zstd; default none = default CodecSpec)")
     ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels")
@@ -97,17 +99,16 @@ def main(argv: list[str] | None = None) -> int:
         return path
 
     def run(name: str, fn: Callable[[str], object]) -> C.Result:
-        times = []
+        times, cpus = [], []
         for _ in range(a.repeats):
             path = fresh()
-            import gc
-            import time
-
             gc.collect()
+            c = time.process_time()
             t = time.perf_counter()
             fn(path)
             times.append(time.perf_counter() - t)
-        r = C.Result(name, a.rows, times)
+            cpus.append(time.process_time() - c)
+        r = C.Result(name, a.rows, times, cpu=cpus)
         print(f"  {name:26s} {r.rows_per_s:8.0f} rows/s {r.gb_per_s:6.2f} GB/s  runs {', '.join(f'{t:.2f}s' for t in times)}", flush=True)
         return r
 
@@ -193,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for key, r in res.items():
             share = "" if key.startswith("writer") or key == "npsave" else f"{r.best / e2e:.0%}"
-            rows.append([r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", share])
-        print(C.table(rows, ["path", "rows/s", "GB/s", "best s", "time / writer time"]))
+            rows.append([r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{r.best_cpu:.2f}", share])
+        print(C.table(rows, ["path", "rows/s", "GB/s", "best s", "CPU s (all threads)", "time / writer time"]))
         comp = res["validate"].best + res["fingerprint"].best + res["zarr"].best
         w = res["writer"]
         print()

@@ -1,0 +1,69 @@
+"""`cachekit verify --recompute`: the cache is what its teacher produces on its inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cachekit.recompute import ulps
+from cachekit.dtypes import numpy_dtype
+
+from .conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def cache(toy_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("rc") / "c.zarr"
+    run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), "--num-workers", "0", "--quiet",
+            "--shard-rows", "16", "--batch-size", "4")
+    return out
+
+
+def test_same_teacher_is_bitwise(cache: Path) -> None:
+    res = json.loads(run_cli("verify", str(cache), "--recompute", "2", "--teacher", "synthetic-oft", "--json").stdout)
+    assert res["ok"] and len(res["shards"]) == 2 and res["shards"] == sorted(res["shards"])
+    assert {a["array"]: a["differing"] for a in res["arrays"]} == {"teacher/hidden": 0, "teacher/actions": 0}
+    hidden = next(a for a in res["arrays"] if a["array"] == "teacher/hidden")
+    from cachekit.reader import CacheReader
+
+    r = CacheReader(str(cache))
+    rows = sum(r.shard_range(s)[1] - r.shard_range(s)[0] for s in res["shards"])
+    assert hidden["elements"] == rows * 56 * 4096
+    all_ = json.loads(run_cli("verify", str(cache), "--recompute", "--teacher", "synthetic-oft", "--json").stdout)
+    assert all_["ok"] and all_["shards"] == list(range(len(all_["shards"])))
+
+
+def test_other_teacher_is_refused_unless_forced(cache: Path) -> None:
+    res = run_cli("verify", str(cache), "--recompute", "1", "--teacher", "synthetic-oft@1", check=2)
+    assert "is not the teacher of" in res.stderr and "weights_digest" in res.stderr and "--force" in res.stderr
+    res = run_cli("verify", str(cache), "--recompute", "1", "--teacher", "synthetic-oft@1", "--force", "--json", check=1)
+    out = json.loads(res.stdout)
+    assert not out["ok"] and out["forced"]
+    hidden = next(a for a in out["arrays"] if a["array"] == "teacher/hidden")
+    assert hidden["differing"] > 0.5 * hidden["elements"] and hidden["max_ulps"] > 0
+    loose = json.loads(run_cli("verify", str(cache), "--recompute", "1", "--teacher", "synthetic-oft@1", "--force", "--tolerance",
+                               str(2**32), "--json").stdout)
+    assert loose["ok"]
+
+
+def test_bad_recompute_arguments(cache: Path) -> None:
+    assert "needs --teacher" in run_cli("verify", str(cache), "--recompute", "1", check=2).stderr
+    assert "number of shards or 'all'" in run_cli("verify", str(cache), "--recompute", "x", "--teacher", "synthetic-oft", check=2).stderr
+    assert "positive number" in run_cli("verify", str(cache), "--recompute", "0", "--teacher", "synthetic-oft", check=2).stderr
+
+
+def test_ulps_counts_representable_steps() -> None:
+    bf = numpy_dtype("bfloat16")
+    one = np.array([1.0], bf)
+    nxt = (one.view(np.uint16) + 1).view(bf)
+    assert ulps(one, nxt)[0] == 1
+    neg = np.array([-0.0], bf)
+    pos = np.array([0.0], bf)
+    assert ulps(neg, pos)[0] == 0  # -0 and +0 are the same point
+    tiny_neg = (neg.view(np.uint16) + 1).view(bf)  # the negative number closest to zero
+    assert ulps(tiny_neg, pos)[0] == 1
+    a = np.array([1.0, 2.0], np.float32)
+    assert list(ulps(a, np.nextafter(a, np.float32(3)))) == [1, 1]
