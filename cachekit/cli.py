@@ -61,6 +61,18 @@ def _episodes(text: str | None) -> list[int] | None:
     return out
 
 
+def cmd_plan(a: argparse.Namespace) -> int:
+    """Estimate a build's size and time."""
+    from .plan import format_plan, plan
+    from .source import parse_key_overrides
+
+    p = plan(a.teacher, dataset=a.dataset, root=a.root, rows=a.rows, key_overrides=parse_key_overrides(a.map),
+             shard_rows=a.shard_rows, chunk_rows=a.chunk_rows, batch_size=a.batch_size, sample_rows=a.sample_rows,
+             num_workers=a.num_workers)
+    _emit(p, a.json, format_plan(p))
+    return 0
+
+
 def cmd_info(a: argparse.Namespace) -> int:
     """Describe a cache."""
     from .info import cache_info, format_info
@@ -161,6 +173,20 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=cmd_build)
+
+    pl = sub.add_parser("plan", help="rows, bytes per array, estimated stored size and build time, before building")
+    pl.add_argument("--teacher", required=True, help="teacher name or checkpoint directory")
+    pl.add_argument("--dataset", help="LeRobot dataset (as for build); measures codecs and speed on a sample")
+    pl.add_argument("--root", help="local root of the dataset when --dataset is a repo id")
+    pl.add_argument("--rows", type=int, help="plan for this many rows (default: the dataset's)")
+    pl.add_argument("--map", action="append", default=[], metavar="ROLE=KEY", help="dataset key for a role, as for build")
+    pl.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256)")
+    pl.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of large arrays (default 16)")
+    pl.add_argument("--batch-size", type=int, default=8, help="teacher batch size for the measured run (default 8)")
+    pl.add_argument("--sample-rows", type=int, default=32, help="rows decoded and run for the measurements (default 32)")
+    pl.add_argument("--num-workers", type=int, default=2, help="decode workers the estimate assumes (default 2)")
+    pl.add_argument("--json", action="store_true", help="print JSON")
+    pl.set_defaults(func=cmd_plan)
 
     i = sub.add_parser("info", help="rows, arrays, codecs, sizes, provenance and fingerprint of a cache")
     i.add_argument("cache", help="cache path or fsspec URL")

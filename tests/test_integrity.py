@@ -248,14 +248,17 @@ def test_truncated_or_deleted_shard_object(cache, name: str, shard: int, damage:
     report = verify(str(path))
     assert not report.ok
     assert [(p.array, p.shard) for p in report.problems] == [(name, shard)]
-    assert all(name in line and f"shard {shard}" in line
-               for line in [f"{p.array} shard {p.shard}: {p.detail}" for p in report.problems])
+    (problem,) = report.problems
+    a, b = rows_of(shard)
+    if damage == "truncated":  # the tail is no longer the shard index: its crc32c fails
+        assert problem.kind == "decode" and "crc32c" in problem.detail
+    else:  # absent reads as zeros, which the row digests refuse (rows holding only zeros aside)
+        assert problem.kind == "checksum" and problem.rows and all(a <= r < b for r in problem.rows)
     for names in (None, [name]):
         with pytest.raises(ChecksumError) as e:
             CacheReader(str(path)).read_shard(shard, names)
         assert (e.value.array, e.value.shard) == (name, shard)
         assert f"array {name}" in str(e.value) and f"shard {shard}" in str(e.value)
-    a, _ = rows_of(shard)
     with pytest.raises(ChecksumError) as e:
         CacheReader(str(path)).read_indices([a + 1], [name])
     assert (e.value.array, e.value.shard) == (name, shard)

@@ -1,0 +1,30 @@
+"""`cachekit plan`: exact logical sizes, measured codec ratios and build rates."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .conftest import run_cli
+
+
+def test_plan_without_dataset_gives_exact_oft_sizes() -> None:
+    p = json.loads(run_cli("plan", "--teacher", "synthetic-oft", "--rows", "101468", "--json").stdout)
+    hidden = next(a for a in p["arrays"] if a["name"] == "teacher/hidden")
+    assert hidden["bytes_per_row"] == 56 * 4096 * 2
+    assert hidden["logical_bytes"] == 101468 * 56 * 4096 * 2  # 46.55 GB: what a user must see first
+    assert hidden["estimated_stored_bytes"] == hidden["logical_bytes"]  # stored uncompressed
+    assert p["shards"] == -(-101468 // 256) and p["measured"] is False
+    text = run_cli("plan", "--teacher", "synthetic-oft", "--rows", "101468").stdout
+    assert "46.55 GB" in text
+
+
+def test_plan_with_dataset_measures(toy_root: Path) -> None:
+    p = json.loads(run_cli("plan", "--teacher", "synthetic-cogact", "--dataset", str(toy_root), "--sample-rows", "8", "--json").stdout)
+    assert p["measured"] and p["sample_rows"] == 8 and p["forward_rows_per_s"] > 0 and p["estimated_build_s"] > 0
+    frames = next(a for a in p["arrays"] if a["name"] == "inputs/image_primary")
+    assert frames["ratio"] > 1.5  # rendered frames compress; the plan measured it
+
+
+def test_plan_needs_rows_or_dataset() -> None:
+    assert "needs --dataset, or --rows" in run_cli("plan", "--teacher", "synthetic-oft", check=2).stderr
