@@ -158,6 +158,7 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     source = open_source(opts.dataset, teacher, root=opts.root, key_overrides=opts.key_overrides, episodes=opts.episodes,
                          video_backend=opts.video_backend)
     teacher.bind(source.stats)
+    teacher.check_tasks(source.tasks)
     arrays = resolve_arrays(teacher, opts.shard_rows, opts.chunk_rows)
     determinism = _deterministic()
     provenance = Provenance(

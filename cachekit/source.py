@@ -64,6 +64,7 @@ class Source:
     fps: float
     stats: dict[str, Any]
     action_horizon: int
+    tasks: list[str] = field(default_factory=list)
     video_backend: str | None = None
     _dataset: Any = field(default=None, repr=False)
 
@@ -163,7 +164,8 @@ def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_
         raise DatasetError(f"dataset {root_path}: episodes {empty[:5]} are empty (0 frames)")
     src = Source(repo_id=repo_id, root=str(root_path), revision=revision, info=info, key_map=key_map, episodes=episodes,
                  rows=sum(lengths[e] for e in chosen), fps=float(info["fps"]), stats=meta.stats or {},
-                 action_horizon=spec.action_horizon, video_backend=video_backend or default_video_backend())
+                 action_horizon=spec.action_horizon, tasks=[str(t) for t in meta.tasks.index],
+                 video_backend=video_backend or default_video_backend())
     if src.rows == 0:
         raise DatasetError(f"dataset {root_path} has no frames")
     _check_values(src)

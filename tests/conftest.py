@@ -58,7 +58,7 @@ def toy_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def write_lerobot_dataset(root: Path, *, image_keys: tuple[str, str] = ("observation.images.image", "observation.images.wrist_image"),
                           state_key: str = "observation.state", action_key: str = "action", action_dim: int = 7,
-                          episodes: int = 2, seed: int = 3) -> Path:
+                          episodes: int = 2, seed: int = 3, task: str | None = None) -> Path:
     """A LeRobot v3 dataset from toy rollouts with chosen key names, written by lerobot's writer (images as PNG frames)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -74,7 +74,7 @@ def write_lerobot_dataset(root: Path, *, image_keys: tuple[str, str] = ("observa
         for t in range(len(ep["action"])):
             ds.add_frame({image_keys[0]: ep["image"][t], image_keys[1]: ep["wrist_image"][t], state_key: ep["state"][t],
                           action_key: ep["action"][t][:action_dim].copy() if action_dim <= 7 else np.resize(ep["action"][t], action_dim),
-                          "task": ep["task"]})
+                          "task": task or ep["task"]})
         ds.save_episode()
     ds.finalize()
     return root

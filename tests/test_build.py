@@ -270,3 +270,10 @@ def test_torchrun_two_ranks_match_one(oft_cache: Path, toy_root: Path, tmp_path:
     m = CacheReader(str(out)).manifest
     assert m.provenance.build.world_size == 2
     assert m.fingerprint == fingerprint(oft_cache)
+
+
+def test_prompt_longer_than_the_context_is_refused_before_work(tmp_path: Path) -> None:
+    ds = write_lerobot_dataset(tmp_path / "long", task="pick up " + "the very small red block and " * 12 + "stop")
+    msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
+    assert "exceed the teacher's context of 64 tokens" in msg
+    assert not (tmp_path / "o.zarr").exists()

@@ -250,8 +250,8 @@ def test_truncated_or_deleted_shard_object(cache, name: str, shard: int, damage:
     assert [(p.array, p.shard) for p in report.problems] == [(name, shard)]
     (problem,) = report.problems
     a, b = rows_of(shard)
-    if damage == "truncated":  # the tail is no longer the shard index: its crc32c fails
-        assert problem.kind == "decode" and "crc32c" in problem.detail
+    if damage == "truncated":  # the tail is no longer a shard index: crc32c fails, or too short
+        assert problem.kind == "decode" and "shard index" in problem.detail
     else:  # absent reads as zeros, which the row digests refuse (rows holding only zeros aside)
         assert problem.kind == "checksum" and problem.rows and all(a <= r < b for r in problem.rows)
     for names in (None, [name]):

@@ -128,6 +128,9 @@ class Teacher(ABC):
     def provenance(self) -> TeacherProvenance:
         """Identity of the teacher: name, family, weights digest, config and its digest."""
 
+    def check_tasks(self, tasks: list[str]) -> None:
+        """Raise TeacherError for any task string ``prepare`` would reject (run before any work)."""
+
     def collate(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Load-time normalization shared by teacher and student (default: uint8 frames -> [0, 1] float)."""
         out = dict(batch)

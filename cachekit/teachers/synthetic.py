@@ -130,6 +130,14 @@ class SyntheticTeacher(Teacher):
         out["targets/action_is_pad"] = np.asarray(row.action_is_pad, bool)
         return out
 
+    def check_tasks(self, tasks: list[str]) -> None:
+        """Every prompt must fit ``max_tokens``."""
+        long = [(t, n) for t in tasks if (n := len(_word_tokens(prompt_for(t), self.vocab))) > self.max_tokens]
+        if long:
+            t, n = long[0]
+            raise TeacherError(f"{len(long)} task prompt(s) exceed the teacher's context of {self.max_tokens} tokens, "
+                               f"e.g. {n} tokens: {t[:60]!r}")
+
     # -- forward ------------------------------------------------------------------------------------
 
     def _w(self) -> dict[str, torch.Tensor]:
