@@ -144,18 +144,29 @@ class CacheReader:
     # -- metadata and digests ---------------------------------------------------------------------
 
     def _check_metadata(self) -> None:
+        """Check every metadata document against the manifest and learn each array's shard layout."""
         if self._meta_checked:
             return
-        for name in [*self.specs, CHECKSUM_ARRAY]:
-            raw = self.objects.get(f"{name}/zarr.json")
+        arrays = [*self.specs, CHECKSUM_ARRAY]
+        keys = sorted(set(self.manifest.metadata_digests) | {f"{n}/zarr.json" for n in arrays})
+        docs: dict[str, bytes] = {}
+        for key in keys:
+            raw = self.objects.get(key)
+            name = key.removesuffix("/zarr.json")
             if raw is None:
-                raise ChecksumError(f"{self.location}: array metadata is missing", array=name)
-            want = self.manifest.metadata_digests.get(name)
+                raise ChecksumError(f"{self.location}: metadata {key} is missing", array=name)
+            want = self.manifest.metadata_digests.get(key)
             got = xxhash.xxh3_128_hexdigest(raw)
             if self.verify and want is not None and want != got:
-                raise ChecksumError("array metadata (zarr.json) does not match the manifest", array=name, expected=want, actual=got)
+                raise ChecksumError(f"metadata {key} does not match the manifest", array=name, expected=want, actual=got)
+            docs[name] = raw
+        for name in arrays:
             dtype = dtypes.numpy_dtype(self.specs[name].dtype) if name in self.specs else np.dtype("uint64")
-            self._layouts[name] = fast_layout(json.loads(raw), dtype)
+            try:
+                meta = json.loads(docs[name])
+            except ValueError:
+                raise ChecksumError(f"metadata {name}/zarr.json is not valid JSON", array=name) from None
+            self._layouts[name] = fast_layout(meta, dtype)
         self._meta_checked = True
 
     def row_digests(self, shard: int) -> np.ndarray:

@@ -139,6 +139,10 @@ class ObjectStore:
         """Delete an object if present."""
         sync(self.store.delete(key))
 
+    def delete_dir(self, prefix: str) -> None:
+        """Delete every object under ``prefix`` (and, on local disk, the directory itself)."""
+        sync(self.store.delete_dir(prefix))
+
     def exists(self, key: str) -> bool:
         """True when the object exists."""
         return bool(sync(self.store.exists(key)))
@@ -166,15 +170,18 @@ class ObjectStore:
 
 def read_root_attributes(objects: ObjectStore, location: str) -> dict[str, Any]:
     """The root group's attributes; CacheNotFoundError when there is no Zarr v3 group."""
-    meta = objects.get("zarr.json")
+    try:
+        meta = objects.get("zarr.json")
+    except (FileNotFoundError, NotADirectoryError):
+        meta = None
     if meta is None:
         raise CacheNotFoundError(f"no cache at {location}: no zarr.json (not a Zarr v3 group)")
     try:
         doc = json.loads(meta)
-    except ValueError as e:
-        from .errors import ManifestError
+    except ValueError as e:  # a stored object that does not parse is damage, like a digest mismatch
+        from .errors import ChecksumError
 
-        raise ManifestError(f"{location}/zarr.json is not valid JSON ({e})") from None
+        raise ChecksumError(f"{location}/zarr.json is not valid JSON ({e})") from None
     if doc.get("node_type") != "group" or doc.get("zarr_format") != 3:
         raise CacheNotFoundError(f"no cache at {location}: zarr.json is not a Zarr v3 group")
     return doc.get("attributes") or {}

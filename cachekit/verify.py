@@ -110,7 +110,8 @@ def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] |
     if not problems:
         fps = {}
         for spec in reader.manifest.arrays:
-            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, np.concatenate(per_array[spec.name]))
+            digests = np.concatenate(per_array[spec.name]) if per_array[spec.name] else np.empty(0, np.uint64)
+            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, digests)
             if fps[spec.name] != reader.manifest.array_fingerprints[spec.name]:
                 problems.append(Problem(spec.name, None, "fingerprint", "array fingerprint differs from the manifest"))
         recomputed = cache_fingerprint(fps)
@@ -127,7 +128,7 @@ class ArrayDiff:
     differing_rows: int = 0
     differing_shards: list[int] = field(default_factory=list)
     first_rows: list[int] = field(default_factory=list)
-    max_abs_diff: float | None = None
+    max_abs_diff: float | int | None = None
 
 
 @dataclass
@@ -155,6 +156,15 @@ def _all_digests(r: CacheReader, name: str) -> np.ndarray:
     return np.concatenate([r.row_digests(s)[:, j] for s in range(r.num_shards)])
 
 
+def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float | int:
+    """Largest |a - b|: exact for integers of any width (Python ints), float64 for floats and bf16."""
+    if a.dtype.kind in "iub":
+        flat_a, flat_b = a.reshape(-1), b.reshape(-1)
+        bad = np.flatnonzero(flat_a != flat_b)
+        return max((abs(int(flat_a[i]) - int(flat_b[i])) for i in bad), default=0)
+    return float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+
+
 def diff(a: str, b: str, *, max_rows: int = 4096) -> DiffReport:
     """Compare the content of caches ``a`` and ``b``; the max |difference| is taken over at most ``max_rows`` rows."""
     ra, rb = CacheReader(a), CacheReader(b)
@@ -172,9 +182,7 @@ def diff(a: str, b: str, *, max_rows: int = 4096) -> DiffReport:
             continue
         rows = np.flatnonzero(_all_digests(ra, name) != _all_digests(rb, name))
         sample = rows[:max_rows]
-        va = ra.read_indices(sample, [name])[name].astype(np.float64)
-        vb = rb.read_indices(sample, [name])[name].astype(np.float64)
-        mad = float(np.max(np.abs(va - vb))) if sample.size else None
+        mad = _max_abs_diff(ra.read_indices(sample, [name])[name], rb.read_indices(sample, [name])[name]) if sample.size else None
         shards = sorted({int(r) // ra.manifest.shard_rows for r in rows})
         out.append(ArrayDiff(name, False, "content differs", int(rows.size), shards, [int(r) for r in rows[:10]], mad))
     return DiffReport(a, b, ra.fingerprint, rb.fingerprint, out)

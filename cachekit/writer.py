@@ -19,12 +19,14 @@ committed; until then every reader refuses the cache as incomplete.
 from __future__ import annotations
 
 import json
+import os
 import threading
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
+import xxhash
 import zarr
 
 from . import dtypes
@@ -122,6 +124,8 @@ class CacheWriter:
             arrays=list(arrays),
             provenance=provenance,
         )
+        if "://" not in str(location) and os.path.exists(location) and not os.path.isdir(location):
+            raise CacheExistsError(f"output {location} exists and is a file, not a directory: choose another output path")
         store = open_store(str(location), read_only=False, storage_options=storage_options)
         objects = ObjectStore(store)
         if not objects.is_empty():
@@ -270,11 +274,12 @@ class CacheWriter:
             update={"source_digest": combine_hex(r.source_digest for r in shards)}
         )
         provenance = self.manifest.provenance.model_copy(update={"dataset": dataset})
-        meta_digests = {}
-        import xxhash
-
-        for name in [*(a.name for a in self.manifest.arrays), CHECKSUM_ARRAY]:
-            meta_digests[name] = xxhash.xxh3_128_hexdigest(self._objects.get(f"{name}/zarr.json") or b"")
+        # Every metadata document but the root's (which holds this manifest): arrays and groups.
+        meta_digests = {
+            key: xxhash.xxh3_128_hexdigest(self._objects.get(key) or b"")
+            for key in self._objects.list_prefix("")
+            if key.endswith("zarr.json") and key != "zarr.json" and not key.startswith(JOURNAL_PREFIX)
+        }
         complete = self.manifest.model_copy(
             update={
                 "status": "complete",
@@ -287,8 +292,7 @@ class CacheWriter:
         )
         complete = Manifest.model_validate(complete.model_dump())  # re-run the consistency checks
         self.manifest = write_manifest(self._objects, complete)
-        for key in self._objects.list_prefix(JOURNAL_PREFIX):  # redundant once the manifest is sealed
-            self._objects.delete(key)
+        self._objects.delete_dir(JOURNAL_PREFIX.rstrip("/"))  # redundant once the manifest is sealed
         return self.manifest
 
     def close(self) -> None:

@@ -454,10 +454,10 @@ def test_unknown_manifest_field_is_a_manifest_error(small_cache) -> None:
         CacheReader(str(path))
 
 
-def test_root_metadata_that_is_not_json_is_a_manifest_error(small_cache) -> None:
+def test_root_metadata_that_is_not_json_is_damage(small_cache) -> None:
     path, _ = small_cache
     (path / "zarr.json").write_bytes(b'{"zarr_format": 3, "node_type": "gr')
-    with pytest.raises(ManifestError, match="not valid JSON"):
+    with pytest.raises(ChecksumError, match="not valid JSON"):
         CacheReader(str(path))
 
 

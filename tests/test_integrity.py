@@ -200,7 +200,9 @@ def test_a_flipped_byte_is_caught(cache, obj: str, where: str) -> None:
     problems = [(p.array, p.shard, p.kind) for p in report.problems]
 
     if kind == "group-metadata":
-        assert assert_never_wrong(path, data) == 0  # no data depends on it: every read stays exact
+        # no data depends on a group's zarr.json, but it is a stored object: reads refuse the damage too
+        assert [k for _, _, k in problems] == ["metadata"]
+        assert assert_never_wrong(path, data) == NUM_SHARDS * len(ARRAYS)
         return
 
     if kind == "array-metadata":

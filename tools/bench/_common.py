@@ -49,32 +49,64 @@ def flat_name(name: str) -> str:
 # -- synthetic data -------------------------------------------------------------------------------
 
 
+def _normal_table(bits: int) -> np.ndarray:
+    """Inverse-CDF table: ``table[u]`` for uniform ``u`` in ``[0, 2**bits)`` is N(0, 1) distributed."""
+    from scipy.special import ndtri
+
+    return ndtri((np.arange(2**bits, dtype=np.float64) + 0.5) / 2**bits).astype(np.float32)
+
+
+_TABLES: dict[str, np.ndarray] = {}
+
+
+def _uniform(rng: np.random.Generator, n: int, bits: int) -> np.ndarray:
+    """``n`` uniform integers in ``[0, 2**bits)`` (uint32), from raw random bytes (fast)."""
+    u = np.frombuffer(rng.bytes(4 * n), dtype=np.uint32)
+    return u >> np.uint32(32 - bits)
+
+
+def bf16_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """bf16 of N(0, 1) samples (20-bit inverse-CDF sampling: ~10x faster than standard_normal here,
+    the same distribution at bf16 resolution, so it compresses like real bf16 activations)."""
+    if "bf16" not in _TABLES:
+        _TABLES["bf16"] = _normal_table(20).astype(BF16).view(np.uint16)
+    n = int(np.prod(shape))
+    return _TABLES["bf16"][_uniform(rng, n, 20)].view(BF16).reshape(shape)
+
+
 def _render(rng: np.random.Generator, n: int, size: int, t0: int, zoom: float, noise: float = 1.0) -> np.ndarray:
     """``n`` smooth, rendered-looking RGB frames: a lit gradient background, a table edge, four
     shaded coloured discs that drift along a trajectory, and mild sensor noise (gaussian, ``noise``
     grey levels std; 0 gives noiseless renders, which compress far better)."""
+    if "noise" not in _TABLES:
+        _TABLES["noise"] = _normal_table(16)
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
     out = np.empty((n, size, size, 3), dtype=np.uint8)
     base = np.stack([0.55 + 0.25 * xx, 0.50 + 0.20 * yy, 0.45 + 0.15 * (1 - xx)], axis=-1) * 255
     base[yy > 0.62] *= 0.7  # a table edge
     colors = np.array([[220, 40, 40], [40, 200, 60], [50, 70, 220], [230, 210, 40]], np.float32)
+    img = np.empty_like(base)
     for i in range(n):
         t = (t0 + i) % EPISODE_LEN
         ep = (t0 + i) // EPISODE_LEN
-        img = base.copy()
+        np.copyto(img, base)
         for k in range(4):
             phase = ep * 1.7 + k * 1.3
-            cx = 0.5 + 0.3 * np.cos(phase) * zoom + 0.004 * t * (k - 1.5)
-            cy = 0.5 + 0.3 * np.sin(phase) * zoom - 0.003 * t
+            cx = 0.5 + 0.3 * np.cos(phase) * min(zoom, 1.3) + 0.004 * t * (k - 1.5)
+            cy = 0.5 + 0.3 * np.sin(phase) * min(zoom, 1.3) - 0.003 * t
             r = 0.07 * zoom
-            d2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (r * r)
+            r0, r1 = max(int((cy - r) * size), 0), min(int((cy + r) * size) + 2, size)
+            c0, c1 = max(int((cx - r) * size), 0), min(int((cx + r) * size) + 2, size)
+            if r0 >= r1 or c0 >= c1:
+                continue
+            d2 = ((xx[r0:r1, c0:c1] - cx) ** 2 + (yy[r0:r1, c0:c1] - cy) ** 2) / (r * r)
             inside = d2 < 1.0
             shade = (1.0 - 0.35 * d2[inside])[:, None]
-            img[inside] = colors[k] * shade
+            img[r0:r1, c0:c1][inside] = colors[k] * shade
         if noise > 0:
-            img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(noise)
+            img += _TABLES["noise"][_uniform(rng, img.size, 16)].reshape(img.shape) * np.float32(noise)
         np.clip(img, 0, 255, out=img)
-        out[i] = img.astype(np.uint8)
+        out[i] = img
     return out
 
 
@@ -90,7 +122,7 @@ def make_rows(rows: int, seed: int = 0, *, noise: float = 1.0, progress: bool = 
     t = time.perf_counter()
     for a in range(0, rows, step):
         b = min(a + step, rows)
-        data["teacher/hidden"][a:b] = rng.standard_normal((b - a, 56, 4096), dtype=np.float32).astype(BF16)
+        data["teacher/hidden"][a:b] = bf16_normal(rng, (b - a, 56, 4096))
         data["inputs/image_primary"][a:b] = _render(rng, b - a, 224, a, 1.0, noise)
         data["inputs/image_wrist"][a:b] = _render(rng, b - a, 224, a, 2.5, noise)
     data["inputs/token_ids"][:] = rng.integers(0, 32000, (rows, 64), dtype=np.int32)

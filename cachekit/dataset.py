@@ -1,0 +1,395 @@
+"""A torch Dataset over a cache: selected arrays, batched reads, shuffled epochs, exact resume.
+
+    from cachekit.dataset import CacheDataset, CacheLoader
+
+    ds = CacheDataset("cache.zarr", arrays=["inputs/", "targets/"])       # SFT: no teacher states
+    ds = CacheDataset("s3://bucket/cache.zarr", storage_options={"endpoint_url": url})
+    loader = CacheLoader(ds, batch_size=32, seed=0, num_workers=4)         # DDP rank/world from torch.distributed
+    for epoch in range(start_epoch, epochs):
+        loader.set_epoch(epoch)
+        for batch in loader:                  # dict name -> tensor (batch, *row_shape); hidden: torch.bfloat16
+            ...
+            ckpt["loader"] = loader.state_dict()   # restore with loader.load_state_dict(ckpt["loader"])
+    calib = ds.subset(512, seed=0)            # a fixed, reproducible calibration subset
+
+``CacheDataset`` is a normal map-style dataset: ``ds[i]`` is a dict of per-row tensors, and
+``ds.__getitems__(indices)`` (which torch's DataLoader calls with each batch) reads the batch at once,
+every needed chunk decoded once, into one tensor per array. It returns a :class:`RowBatch`, a
+sequence of per-row dicts that also holds the collated batch: torch's ``default_collate`` works on it
+(one extra copy), :func:`collate` hands the collated batch through without copying. In a DataLoader
+worker the batch tensors are allocated in shared memory, so sending them to the trainer copies
+nothing either.
+
+Each process opens its own :class:`~cachekit.reader.CacheReader` on first use (the dataset pickles
+without one, and a forked copy notices the new process id and reopens); nothing is cached beyond the
+dataset instance. A reader that finds another cache fingerprint than the one the dataset was created
+on raises :class:`~cachekit.errors.ChecksumError`: a cache rebuilt in place never mixes rows.
+
+With :class:`~cachekit.sampler.CacheSampler` (which :class:`CacheLoader` sets up), batches carry
+hints about which shards their worker reads again; the dataset then reads such a shard whole, once,
+and keeps it decoded until its last batch, so each chunk is decoded about once per epoch and a
+worker holds at most about one shuffle window of decoded rows (two while a batch straddles two
+windows). Without hints (any other sampler) it reads chunk by chunk, batch by batch. ``stats``
+counts bytes decoded and delivered per process (read amplification = decoded / delivered).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, overload
+
+import numpy as np
+import torch
+import xxhash
+from torch.utils.data import DataLoader, Dataset, get_worker_info
+from torch.utils.data._utils.collate import default_collate
+
+from . import dtypes
+from .errors import ChecksumError, ConfigError, UnknownArrayError
+from .reader import CacheReader
+from .sampler import TAG_SUBSET, CacheSampler, PlannedBatch, SamplingLayout, permutation
+
+__all__ = ["CacheDataset", "CacheLoader", "ReadStats", "RowBatch", "collate"]
+
+_ROLES = ("inputs", "targets", "teacher", "index")
+
+
+@dataclass
+class ReadStats:
+    """What one process's dataset read, for read amplification and memory checks."""
+
+    bytes_decoded: int = 0
+    """Decoded bytes of every chunk read (whole chunks, even where only some rows were used)."""
+    bytes_delivered: int = 0
+    """Bytes of the rows returned."""
+    rows_delivered: int = 0
+    """Rows returned."""
+    shards_whole: int = 0
+    """Shards read whole into a window."""
+    chunk_reads: int = 0
+    """Batches (or parts) read chunk by chunk."""
+    window_bytes: int = 0
+    """Decoded bytes held in windows now."""
+    peak_window_bytes: int = 0
+    """The most decoded bytes ever held in windows at once (while serving a batch)."""
+
+    @property
+    def amplification(self) -> float:
+        """Bytes decoded / bytes delivered (1.0 = every decoded byte was delivered once)."""
+        return self.bytes_decoded / self.bytes_delivered if self.bytes_delivered else 0.0
+
+    def add(self, other: ReadStats) -> ReadStats:
+        """The sum of two processes' counts (peaks add: they coexist)."""
+        return ReadStats(*(getattr(self, f) + getattr(other, f) for f in self.__dataclass_fields__))
+
+
+class RowBatch(Sequence[dict[str, torch.Tensor]]):
+    """A fetched batch: a sequence of per-row dicts (views) that also holds the collated batch."""
+
+    def __init__(self, collated: dict[str, torch.Tensor], n: int):
+        self.collated = collated
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    @overload
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[dict[str, torch.Tensor]]: ...
+
+    def __getitem__(self, i: int | slice) -> dict[str, torch.Tensor] | list[dict[str, torch.Tensor]]:
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._n))]
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        return {k: v[i] for k, v in self.collated.items()}
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        for i in range(self._n):
+            yield self[i]
+
+
+def collate(batch: Any) -> Any:
+    """``DataLoader`` collate for :class:`CacheDataset`: a :class:`RowBatch` passes through as its
+    collated dict (no copy); anything else goes to torch's ``default_collate``."""
+    if isinstance(batch, RowBatch):
+        return batch.collated
+    return default_collate(batch)
+
+
+def _select(reader: CacheReader, arrays: Iterable[str] | str | None) -> list[str]:
+    if arrays is None:
+        return reader.array_names
+    if isinstance(arrays, str):
+        arrays = [arrays]
+    out: list[str] = []
+    for a in arrays:
+        role = a.rstrip("/")
+        if a in reader.specs:
+            picked = [a]
+        elif role in _ROLES:
+            picked = [n for n in reader.array_names if n.split("/", 1)[0] == role]
+            if not picked:
+                raise UnknownArrayError(f"{reader.location} has no {role}/ arrays; it holds {reader.array_names}")
+        else:
+            raise UnknownArrayError(f"{reader.location} has no array {a!r}; it holds {reader.array_names} "
+                                    f"(or select a role: {', '.join(r + '/' for r in _ROLES)})")
+        out += [n for n in picked if n not in out]
+    if not out:
+        raise ConfigError("no arrays selected")
+    return out
+
+
+def _shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor in shared memory (what default_collate does in workers, minus the copy)."""
+    nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
+    storage = torch.UntypedStorage._new_shared(nbytes)
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+
+
+def _np_view(t: torch.Tensor) -> np.ndarray:
+    """A writable numpy view of a CPU tensor (bf16 as uint16 bits)."""
+    return t.view(torch.uint16).numpy() if t.dtype == torch.bfloat16 else t.numpy()
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return a.view(np.uint16) if a.dtype == dtypes.numpy_dtype("bfloat16") else a
+
+
+class CacheDataset(Dataset[dict[str, torch.Tensor]]):
+    """Rows of one cache as dicts of tensors. See the module docstring.
+
+    ``location``: a path or fsspec URL; ``arrays``: names and/or roles (``"inputs/"``) to load
+    (default all); ``rows``: the cache rows this dataset exposes, in order (default all), e.g. a
+    calibration subset; ``verify`` and ``storage_options`` go to the reader.
+    """
+
+    def __init__(
+        self, location: str | os.PathLike[str], arrays: Iterable[str] | str | None = None, *,
+        rows: Sequence[int] | np.ndarray | None = None, verify: bool = True, storage_options: dict[str, Any] | None = None,
+    ):
+        reader = CacheReader(str(location), verify=verify, storage_options=storage_options)
+        self.location = reader.location
+        self.verify = verify
+        self.storage_options = dict(storage_options) if storage_options else None
+        self.arrays = _select(reader, arrays)
+        self.specs = {n: reader.specs[n] for n in self.arrays}
+        self.fingerprint: str = reader.fingerprint or ""
+        self.cache_rows = reader.rows
+        self.shard_rows = reader.manifest.shard_rows
+        self.num_shards = reader.num_shards
+        self.row_index = self._check_rows(rows)
+        self._row_nbytes = {n: math.prod(s.row_shape) * dtypes.numpy_dtype(s.dtype).itemsize for n, s in self.specs.items()}
+        self._torch_dtype = {n: dtypes.to_torch(np.empty(0, dtypes.numpy_dtype(s.dtype))).dtype for n, s in self.specs.items()}
+        self._reader: CacheReader | None = None
+        self._pid: int | None = None
+        self._windows: dict[int, dict[int, dict[str, np.ndarray]]] = {}
+        self.stats = ReadStats()
+
+    def _check_rows(self, rows: Sequence[int] | np.ndarray | None) -> np.ndarray | None:
+        if rows is None:
+            return None
+        idx = np.asarray(rows)
+        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+            raise ConfigError(f"rows must be a 1-D sequence of integers, got shape {idx.shape} dtype {idx.dtype}")
+        idx = idx.astype(np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.cache_rows):
+            raise ConfigError(f"rows must lie in 0..{self.cache_rows - 1} (the cache has {self.cache_rows} rows)")
+        return idx
+
+    # -- pickling and per-process reader ------------------------------------------------------------
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.update(_reader=None, _pid=None, _windows={}, stats=ReadStats())
+        return state
+
+    @property
+    def reader(self) -> CacheReader:
+        """This process's reader (opened on first use; reopened after a fork)."""
+        if self._reader is None or self._pid != os.getpid():
+            r = CacheReader(self.location, verify=self.verify, storage_options=self.storage_options)
+            if r.fingerprint != self.fingerprint:
+                raise ChecksumError(f"{self.location} changed since this dataset was created (another cache fingerprint)",
+                                    expected=self.fingerprint, actual=r.fingerprint)
+            self._reader, self._pid, self._windows, self.stats = r, os.getpid(), {}, ReadStats()
+        return self._reader
+
+    # -- description ------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return self.cache_rows if self.row_index is None else int(self.row_index.size)
+
+    def __repr__(self) -> str:
+        sel = "all rows" if self.row_index is None else f"{len(self)} of {self.cache_rows} rows"
+        return f"CacheDataset({self.location!r}, {sel}, arrays={self.arrays})"
+
+    @property
+    def row_nbytes(self) -> int:
+        """Bytes of one row of the selected arrays."""
+        return sum(self._row_nbytes.values())
+
+    def cache_rows_of(self, positions: Sequence[int] | np.ndarray) -> np.ndarray:
+        """Cache row of each dataset position."""
+        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
+        n = len(self)
+        if pos.size and (pos.min() < 0 or pos.max() >= n):
+            raise IndexError(f"dataset index outside 0..{n - 1}")
+        return pos if self.row_index is None else self.row_index[pos]
+
+    def sampling_layout(self) -> SamplingLayout:
+        """What :class:`~cachekit.sampler.CacheSampler` needs: shard of each position, shard sizes, chunking."""
+        S, N = self.shard_rows, self.cache_rows
+        rows = np.arange(N, dtype=np.int64) if self.row_index is None else self.row_index
+        sizes = np.minimum(S, N - np.arange(self.num_shards, dtype=np.int64) * S)
+        sub = [s.chunk_rows for s in self.specs.values() if s.chunk_rows < S]
+        selection = "all" if self.row_index is None else xxhash.xxh3_128_hexdigest(self.row_index.astype("<i8").tobytes())
+        return SamplingLayout(shard_of=rows // S, shard_sizes=sizes, chunk_rows=max(sub) if sub else S,
+                              fingerprint=self.fingerprint, selection=selection)
+
+    def subset(self, n: int, seed: int = 0) -> CacheDataset:
+        """``n`` distinct rows of this dataset chosen from ``seed`` alone (same rows on any machine),
+        in cache order: e.g. the calibration rows for pruning."""
+        if not 0 <= n <= len(self):
+            raise ConfigError(f"subset of {n} rows asked from a dataset of {len(self)} rows")
+        positions = np.sort(permutation(len(self), seed, TAG_SUBSET)[:n])
+        out = copy.copy(self)
+        out.__dict__.update(self.__getstate__())
+        out.row_index = self.cache_rows_of(positions)
+        return out
+
+    # -- reads ------------------------------------------------------------------------------------
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not isinstance(index, int | np.integer):
+            raise TypeError(f"CacheDataset indices are integers, got {type(index).__name__}")
+        batch = self.__getitems__([int(index)])
+        return {k: v[0] for k, v in batch.collated.items()}
+
+    def __getitems__(self, indices: Sequence[int]) -> RowBatch:
+        """The rows at ``indices`` (dataset positions) as one batch; see the module docstring."""
+        reader = self.reader
+        rows = self.cache_rows_of(indices)
+        n = rows.size
+        shared = get_worker_info() is not None
+        out = {name: (_shared_empty if shared else torch.empty)((n, *self.specs[name].row_shape), dtype=self._torch_dtype[name])
+               for name in self.arrays}
+        views = {name: _np_view(t) for name, t in out.items()}
+        hint = indices if isinstance(indices, PlannedBatch) else None
+        window = self._windows.setdefault(hint.stream, {}) if hint is not None else None
+        S = self.shard_rows
+        shard = rows // S
+        direct: list[np.ndarray] = []
+        for s in np.unique(shard).tolist():
+            sel = np.flatnonzero(shard == s)
+            if window is None or (s not in window and s not in hint.hold):
+                direct.append(sel)
+                continue
+            if s not in window:
+                window[s] = reader.read_shard(s, self.arrays)
+                self.stats.shards_whole += 1
+                self.stats.bytes_decoded += self._decoded_whole(s)
+            data = window[s]
+            local = rows[sel] - s * S
+            for name in self.arrays:
+                _gather(views[name], sel, _bits(data[name]), local)
+        if window is not None:
+            held = sum(self._window_nbytes(w) for w in self._windows.values())
+            self.stats.peak_window_bytes = max(self.stats.peak_window_bytes, held)
+            for s in [s for s in window if s not in hint.hold]:
+                del window[s]
+            self.stats.window_bytes = sum(self._window_nbytes(w) for w in self._windows.values())
+        if direct:
+            sel = np.concatenate(direct)
+            got = reader.read_indices(rows[sel], self.arrays)
+            for name in self.arrays:
+                views[name][sel] = _bits(got[name])
+            self.stats.chunk_reads += 1
+            self.stats.bytes_decoded += self._decoded_chunks(rows[sel])
+        self.stats.rows_delivered += n
+        self.stats.bytes_delivered += n * self.row_nbytes
+        return RowBatch(out, n)
+
+    def _window_nbytes(self, window: dict[int, dict[str, np.ndarray]]) -> int:
+        return sum(a.nbytes for shard in window.values() for a in shard.values())
+
+    def _shard_len(self, s: int) -> int:
+        return min(self.shard_rows, self.cache_rows - s * self.shard_rows)
+
+    def _decoded_whole(self, s: int) -> int:
+        total = 0
+        for name, spec in self.specs.items():
+            c = spec.chunk_rows
+            total += -(-self._shard_len(s) // c) * c * self._row_nbytes[name]
+        return total
+
+    def _decoded_chunks(self, rows: np.ndarray) -> int:
+        """Bytes the reader decodes for ``rows`` (whole chunks, each once; see read_indices)."""
+        total = 0
+        for name, spec in self.specs.items():
+            c = spec.chunk_rows
+            total += np.unique(rows // c).size * c * self._row_nbytes[name]
+        return total
+
+
+def _gather(dst: np.ndarray, sel: np.ndarray, src: np.ndarray, local: np.ndarray) -> None:
+    """``dst[sel] = src[local]`` with one copy when ``sel`` is a run (sorted batches make it one)."""
+    if sel.size and sel[-1] - sel[0] + 1 == sel.size:
+        np.take(src, local, axis=0, out=dst[sel[0]:sel[-1] + 1])
+    else:
+        dst[sel] = src[local]
+
+
+class CacheLoader(DataLoader):
+    """A torch ``DataLoader`` over a :class:`CacheDataset` with :class:`~cachekit.sampler.CacheSampler`,
+    :func:`collate`, and exact mid-epoch resume.
+
+    ``state_dict()`` records the batches delivered so far in the current epoch; a loader built the
+    same way (same cache, arguments and world size, in any process) and given ``load_state_dict``
+    yields exactly the remaining batches of that epoch, bit for bit. Other keyword arguments go to
+    ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ``persistent_workers``, ...).
+    """
+
+    def __init__(
+        self, dataset: CacheDataset, batch_size: int, *, seed: int = 0, shuffle: bool = True, window_shards: int = 4,
+        num_workers: int = 0, world_size: int | None = None, rank: int | None = None, drop_last: bool = False,
+        drop_last_batch: bool = False, **kwargs: Any,
+    ):
+        sampler = CacheSampler(dataset, batch_size, seed=seed, shuffle=shuffle, window_shards=window_shards,
+                               num_workers=num_workers, world_size=world_size, rank=rank, drop_last=drop_last,
+                               drop_last_batch=drop_last_batch)
+        kwargs.setdefault("collate_fn", collate)
+        super().__init__(dataset, batch_sampler=sampler, num_workers=num_workers, **kwargs)
+        self._delivered = 0
+        self._iter_epoch: int | None = None
+
+    @property
+    def cache_sampler(self) -> CacheSampler:
+        """The batch sampler (its ``plan()`` shows the epoch's batches)."""
+        return self.batch_sampler  # type: ignore[return-value]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the epoch of the next iteration (call it before each epoch, as with DistributedSampler)."""
+        self.cache_sampler.set_epoch(epoch)
+
+    def __iter__(self) -> Iterator[Any]:  # type: ignore[override]
+        s = self.cache_sampler
+        self._iter_epoch, self._delivered = s.epoch, s.resume_offset
+        for batch in super().__iter__():
+            self._delivered += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, Any]:
+        """The position after the batches delivered so far in the current epoch (JSON-serialisable)."""
+        s = self.cache_sampler
+        return s.state_dict(self._delivered if self._iter_epoch == s.epoch else s.resume_offset)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from ``state`` (see :meth:`CacheSampler.load_state_dict` for the checks)."""
+        self.cache_sampler.load_state_dict(state)
+        self._iter_epoch = None
