@@ -45,6 +45,8 @@ class SyntheticTeacher(Teacher):
     def __init__(self, family: str, *, seed: int = 0, hidden_dim: int = 4096, image_size: int = 224, max_tokens: int = 64, vocab: int = 32000):
         if family not in ("oft", "cogact"):
             raise TeacherError(f"synthetic teacher family must be 'oft' or 'cogact', not {family!r}")
+        if image_size % 4:
+            raise TeacherError(f"synthetic teacher image_size must be a multiple of 4 (4x4 pooled features), got {image_size}")
         self.family, self.seed, self.hidden_dim = family, seed, hidden_dim
         self.image_size, self.max_tokens, self.vocab = image_size, max_tokens, vocab
         oft = family == "oft"
@@ -160,8 +162,11 @@ class SyntheticTeacher(Teacher):
         w = self._w()
         feats = []
         for cam in self.cameras:
-            img = batch[f"inputs/image_{cam}"].to(torch.float64).permute(0, 3, 1, 2) / 255.0
-            feats.append(torch.nn.functional.adaptive_avg_pool2d(img, 4).flatten(1))  # (B, 48)
+            img = batch[f"inputs/image_{cam}"]  # (B, S, S, 3) uint8
+            B, S = img.shape[0], img.shape[1]
+            # 4x4 average pooling as exact integer sums: cheap, and independent of batch composition
+            sums = img.reshape(B, 4, S // 4, 4, S // 4, 3).to(torch.int32).sum(dim=(2, 4), dtype=torch.int64)
+            feats.append(sums.to(torch.float64).flatten(1) / (255.0 * (S // 4) ** 2))  # (B, 48)
         mask = batch["inputs/attention_mask"].to(torch.float64)
         emb = w["embed"][batch["inputs/token_ids"].long()] * mask[..., None]
         feats.append(emb.sum(1) / mask.sum(1, keepdim=True).clamp(min=1))
