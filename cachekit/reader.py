@@ -225,11 +225,20 @@ class CacheReader:
         okey = shard_key(name, len(layout.row_shape), shard)
         whole = None
         if chunks is None or len(wanted) * 2 > n_slots:  # most of the shard: one request for the object
-            whole = self.objects.get_array(okey)
+            whole = self.objects.get_mapped(okey)
             if whole is None:
                 whole = np.empty(0, np.uint8)
         index = self._shard_index(name, shard, layout, whole)
-        out = np.empty((len(wanted) * layout.chunk_rows, *layout.row_shape), dtype=layout.dtype)
+        C = layout.chunk_rows
+        if whole is not None and layout.compressor is None and wanted:
+            # Uncompressed chunks laid out back to back (as zarr writes a whole shard): one view.
+            offs = index[wanted, 0].astype(np.int64)
+            lens = index[wanted, 1].astype(np.int64)
+            first = int(offs[0])
+            if (np.all(lens == layout.chunk_nbytes) and np.all(offs == first + np.arange(len(wanted)) * layout.chunk_nbytes)
+                    and first + len(wanted) * layout.chunk_nbytes <= whole.size - layout.index_nbytes):
+                return whole[first:first + len(wanted) * layout.chunk_nbytes].view(layout.dtype).reshape(len(wanted) * C, *layout.row_shape)
+        out = np.empty((len(wanted) * C, *layout.row_shape), dtype=layout.dtype)
         for pos, k in enumerate(wanted):
             if not chunk_present(index, k):  # never written: the fill value (0), as Zarr reads it
                 out[pos * layout.chunk_rows:(pos + 1) * layout.chunk_rows] = 0
@@ -243,7 +252,7 @@ class CacheReader:
                 raw = self.objects.get_range(okey, off, off + nbytes)
                 if raw is None or len(raw) != nbytes:
                     raise ChecksumError(f"chunk {k} could not be read whole", array=name, shard=shard)
-            out[pos * layout.chunk_rows:(pos + 1) * layout.chunk_rows] = decode_chunk(raw, layout, array=name, shard=shard)
+            decode_chunk(raw, layout, array=name, shard=shard, out=out[pos * C:(pos + 1) * C])
         return out
 
     def _verify_rows(self, name: str, shard: int, rows: np.ndarray, data: np.ndarray) -> None:

@@ -104,18 +104,31 @@ def parse_index(index_bytes: bytes | memoryview | np.ndarray, layout: ShardLayou
     return np.frombuffer(body, dtype="<u8").reshape(layout.chunks_per_shard, 2)
 
 
-def decode_chunk(raw: memoryview | bytes | np.ndarray, layout: ShardLayout, *, array: str, shard: int) -> np.ndarray:
-    """One full chunk ``(chunk_rows, *row_shape)`` decoded from its stored bytes."""
+def decode_chunk(raw: memoryview | bytes | np.ndarray, layout: ShardLayout, *, array: str, shard: int,
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """One full chunk ``(chunk_rows, *row_shape)`` decoded from its stored bytes.
+
+    With ``out`` (a C-contiguous array of the chunk's shape) the chunk is decoded into it; without,
+    an uncompressed chunk comes back as a zero-copy view of ``raw``.
+    """
     shape = (layout.chunk_rows, *layout.row_shape)
     try:
         if layout.compressor is None:
-            data = raw
-        else:
-            data = numcodecs.get_codec(layout.compressor).decode(raw)
-        out = np.frombuffer(data, dtype=layout.dtype)
-        if out.size * layout.dtype.itemsize != layout.chunk_nbytes:
-            raise ValueError(f"decoded {out.size * layout.dtype.itemsize} bytes, expected {layout.chunk_nbytes}")
-        return out.reshape(shape)
+            if len(raw) != layout.chunk_nbytes:
+                raise ValueError(f"chunk holds {len(raw)} bytes, expected {layout.chunk_nbytes}")
+            view = np.frombuffer(raw, dtype=layout.dtype).reshape(shape)
+            if out is None:
+                return view
+            out[...] = view
+            return out
+        codec = numcodecs.get_codec(layout.compressor)
+        if out is not None:
+            codec.decode(raw, out=out.reshape(-1).view(np.uint8))
+            return out
+        data = np.frombuffer(codec.decode(raw), dtype=layout.dtype)
+        if data.size * layout.dtype.itemsize != layout.chunk_nbytes:
+            raise ValueError(f"decoded {data.size * layout.dtype.itemsize} bytes, expected {layout.chunk_nbytes}")
+        return data.reshape(shape)
     except (ValueError, RuntimeError, TypeError) as e:
         raise ChecksumError(f"chunk does not decode ({e})", array=array, shard=shard) from None
 

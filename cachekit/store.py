@@ -121,6 +121,22 @@ class ObjectStore:
         buf = sync(self.store.get(key, _PROTO))
         return None if buf is None else buf.as_numpy_array()
 
+    def get_mapped(self, key: str) -> np.ndarray | None:
+        """The whole object as a uint8 array, memory-mapped (copy-on-write) on local disk.
+
+        Mapping a page-cached shard costs no copy: uncompressed chunks are then views of the page
+        cache. Other backends read the object into memory (:meth:`get_array`).
+        """
+        if not isinstance(self.store, LocalStore):
+            return self.get_array(key)
+        path = Path(self.store.root) / key
+        try:
+            if path.stat().st_size == 0:
+                return np.empty(0, np.uint8)
+            return np.memmap(path, dtype=np.uint8, mode="c").view(np.ndarray)
+        except FileNotFoundError:
+            return None
+
     def get_range(self, key: str, start: int, stop: int) -> bytes | None:
         """Bytes ``[start, stop)`` of an object."""
         buf = sync(self.store.get(key, _PROTO, byte_range=RangeByteRequest(start, stop)))
