@@ -157,7 +157,7 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     teacher = load_teacher(opts.teacher)
     source = open_source(opts.dataset, teacher, root=opts.root, key_overrides=opts.key_overrides, episodes=opts.episodes,
                          video_backend=opts.video_backend)
-    teacher.bind(source.stats)
+    teacher.bind(source.role_stats())
     teacher.check_tasks(source.tasks)
     arrays = resolve_arrays(teacher, opts.shard_rows, opts.chunk_rows)
     determinism = _deterministic()

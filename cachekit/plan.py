@@ -45,7 +45,7 @@ def plan(teacher: str, *, dataset: str | None = None, root: str | None = None, r
     source = None
     if dataset is not None:
         source = open_source(dataset, model, root=root, key_overrides=key_overrides)
-        model.bind(source.stats)
+        model.bind(source.role_stats())
         rows = source.rows if rows is None else rows
     arrays = resolve_arrays(model, shard_rows, chunk_rows)
     out: dict[str, Any] = {"teacher": teacher, "dataset": dataset, "rows": rows, "shard_rows": shard_rows,

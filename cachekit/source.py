@@ -68,6 +68,16 @@ class Source:
     video_backend: str | None = None
     _dataset: Any = field(default=None, repr=False)
 
+    def role_stats(self) -> dict[str, Any]:
+        """lerobot's stats with the mapped keys also under their role names (``action``, ``state``,
+        and ``observation.state``), so a teacher's ``bind`` finds them whatever the dataset calls them."""
+        out = dict(self.stats)
+        if self.key_map.get("action") in self.stats:
+            out["action"] = self.stats[self.key_map["action"]]
+        if self.key_map.get("state") in self.stats:
+            out["state"] = out["observation.state"] = self.stats[self.key_map["state"]]
+        return out
+
     def dataset(self) -> Any:
         """The LeRobotDataset (opened on first use, once per process)."""
         if self._dataset is None:

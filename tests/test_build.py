@@ -79,7 +79,7 @@ def test_cached_inputs_are_exactly_what_prepare_produced(oft_cache: Path, toy_ro
 
     teacher = load_teacher("synthetic-oft")
     source = open_source(str(toy_root), teacher)
-    teacher.bind(source.stats)
+    teacher.bind(source.role_stats())
     rows = PreparedRows(source, teacher)
     r = CacheReader(str(oft_cache))
     for i in (0, 7, len(rows) - 1):

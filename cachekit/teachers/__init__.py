@@ -27,9 +27,13 @@ TEACHERS = {
 
 
 def load_teacher(name_or_dir: str) -> Teacher:
-    """A teacher by built-in name, or from an HF-style checkpoint directory (see :func:`save_teacher`)."""
+    """A teacher by built-in name (``synthetic-oft``, ``synthetic-oft@SEED``, ``tiny-oft``, ...), or from an
+    HF-style checkpoint directory (see :func:`save_teacher`)."""
     if name_or_dir in TEACHERS:
         return TEACHERS[name_or_dir]()
+    family, sep, seed = name_or_dir.partition("@")  # synthetic-oft@7: the same teacher with another seed
+    if sep and family in ("synthetic-oft", "synthetic-cogact") and seed.isdigit():
+        return SyntheticTeacher(family.split("-", 1)[1], seed=int(seed))
     path = Path(name_or_dir)
     if path.is_dir():
         return load_checkpoint(path)

@@ -110,7 +110,11 @@ class Teacher(ABC):
 
     @abstractmethod
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        """Fix the dataset-dependent preprocessing (action normalization) from lerobot's stats."""
+        """Fix the dataset-dependent preprocessing (action normalization) from lerobot's stats.
+
+        The build passes ``Source.role_stats()``: the mapped keys are also present under ``action``
+        and ``state`` / ``observation.state``.
+        """
 
     @abstractmethod
     def preprocessing_config(self) -> dict[str, Any]:

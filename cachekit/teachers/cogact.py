@@ -41,8 +41,9 @@ from pydantic import Field, model_validator
 from torch import nn
 
 from ..schemas import ArraySpec
-from .oft import TINY_LLM, TINY_WORDS, _towers
-from .prismatic import LLAMA2_7B, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _Config, build_word_tokenizer
+from .prismatic import (
+    LLAMA2_7B, TINY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _Config, dinosiglip_towers,
+)
 
 __all__ = ["ActionModel", "COGACT_7B", "CogactConfig", "CogactPolicy", "CogactTeacher", "DIT_SIZES", "DiT", "DitConfig",
            "TINY_COGACT", "cosine_betas", "ddim_timesteps", "row_seeds"]
@@ -282,9 +283,9 @@ def row_seeds(batch: Mapping[str, torch.Tensor], seed: int) -> list[int]:
     return out
 
 
-TINY_COGACT = CogactConfig(seed=1, image_size=32, vision=_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
+TINY_COGACT = CogactConfig(seed=1, image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
                            dit=DitConfig(depth=2, hidden_size=32, num_heads=2))
-COGACT_7B = CogactConfig(dtype="bfloat16", image_size=224, vision=_towers((1024, 24, 16), (1152, 27, 16), 14),
+COGACT_7B = CogactConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
                          llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, dit=dit_config("B"))
 
 
@@ -295,12 +296,9 @@ class CogactTeacher(PrismaticTeacher):
     config_cls = CogactConfig
     cameras = ("primary",)
     causal = True
+    suffix_description = "space token and </s> (the cognition token), always appended"
     presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-cogact": (TINY_COGACT, True), "cogact-7b": (COGACT_7B, False)}
     config: CogactConfig
-
-    @classmethod
-    def preset_tokenizer(cls, config: PrismaticConfig) -> Any:
-        return build_word_tokenizer(TINY_WORDS)
 
     def _arrays(self) -> list[ArraySpec]:
         c = self.config
@@ -313,9 +311,6 @@ class CogactTeacher(PrismaticTeacher):
 
     def _prompt_suffix(self, ids: list[int]) -> list[int]:
         return [*ids, self.space, self.eos]
-
-    def _suffix_description(self) -> str:
-        return "space token and </s> (the cognition token), always appended"
 
     def _new_model(self) -> nn.Module:
         return CogactPolicy(self.config)
@@ -350,7 +345,7 @@ class CogactTeacher(PrismaticTeacher):
         return torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(s), dtype=torch.float32)
                             for s in row_seeds(batch, self.config.seed)])
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Cognition feature (bf16) and guided DDIM actions (float32, clipped to [-1, 1]) per row."""
         noise = self.initial_noise(batch)

@@ -33,14 +33,12 @@ from torch import nn
 
 from ..errors import TeacherError
 from ..schemas import ArraySpec
-from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow
 from .prismatic import (
-    DINO_MEAN, DINO_STD, LLAMA2_7B, SIGLIP_MEAN, SIGLIP_STD, LlmConfig, LlmInputs, PrismaticConfig, PrismaticTeacher,
-    PrismaticVLM, VisionTowerConfig, _bounds, build_word_tokenizer,
+    LLAMA2_7B, TINY_LLM, TINY_WORDS, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _bounds, dinosiglip_towers,
 )
 
-__all__ = ["L1RegressionActionHead", "MLPResNet", "OftConfig", "OftPolicy", "OftTeacher", "ProprioProjector", "TINY_OFT", "OFT_7B"]
+__all__ = ["L1RegressionActionHead", "MLPResNet", "OftConfig", "OftPolicy", "OftTeacher", "ProprioProjector", "OFT_7B", "TINY_OFT"]
 
 
 class OftConfig(PrismaticConfig):
@@ -126,26 +124,9 @@ class OftPolicy(PrismaticVLM):
         self.action_head = L1RegressionActionHead(cfg.llm.hidden_size, cfg.action_dim, cfg.action_horizon, cfg.head_blocks)
 
 
-def _towers(dino: tuple[int, int, int], siglip: tuple[int, int, int], patch: int) -> tuple[VisionTowerConfig, VisionTowerConfig]:
-    """(embed_dim, depth, heads) of DINOv2-reg and SigLIP towers with their upstream structure."""
-    return (VisionTowerConfig(name="dino", embed_dim=dino[0], depth=dino[1], num_heads=dino[2], patch_size=patch, reg_tokens=4,
-                              no_embed_class=True, init_values=1e-5, mean=DINO_MEAN, std=DINO_STD),
-            VisionTowerConfig(name="siglip", embed_dim=siglip[0], depth=siglip[1], num_heads=siglip[2], mlp_ratio=3.7362,
-                              patch_size=patch, class_token=False, global_pool="map", mean=SIGLIP_MEAN, std=SIGLIP_STD))
-
-
-TINY_LLM = LlmConfig(vocab_size=128, hidden_size=64, intermediate_size=172, num_hidden_layers=2, num_attention_heads=4,
-                     num_key_value_heads=4, max_position_embeddings=512)
-#: Words of the tiny presets' tokenizer: the prompt template, the toy tasks, common LIBERO words.
-TINY_WORDS = tuple(dict.fromkeys(
-    "In : What action should the robot take to ? Out <act>".split()
-    + " ".join(TASKS).split()
-    + ("pick up put place it on in into the a and of top bottom left right front back open close turn push drawer "
-       "cabinet bowl plate mug basket stove microwave black white red wooden ketchup butter cream cheese soup sauce "
-       "bottle book caddy box tray rack middle both . ,").split()))
-TINY_OFT = OftConfig(image_size=32, vision=_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
+TINY_OFT = OftConfig(image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
                      resize="lanczos", center_crop_scale=0.9, action_placeholder_id=TINY_WORDS.index("<act>") + 5)
-OFT_7B = OftConfig(dtype="bfloat16", image_size=224, vision=_towers((1024, 24, 16), (1152, 27, 16), 14),
+OFT_7B = OftConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
                    llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, resize="lanczos",
                    center_crop_scale=0.9)
 
@@ -157,19 +138,14 @@ class OftTeacher(PrismaticTeacher):
     config_cls = OftConfig
     cameras = ("primary", "wrist")
     causal = False
+    needs_state = True
+    suffix_description = "space token (if missing); then, in forward, 56 action placeholders (embeddings zeroed) and </s>"
     presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-oft": (TINY_OFT, True), "oft-7b": (OFT_7B, False)}
     config: OftConfig
 
     def __init__(self, config: OftConfig, **kwargs: Any):
         super().__init__(config, **kwargs)
         self.proprio_normalizer: ActionNormalizer | None = None
-
-    @classmethod
-    def preset_tokenizer(cls, config: PrismaticConfig) -> Any:
-        return build_word_tokenizer(TINY_WORDS)
-
-    def _needs_state(self) -> bool:
-        return True
 
     def _arrays(self) -> list[ArraySpec]:
         c = self.config
@@ -185,9 +161,6 @@ class OftTeacher(PrismaticTeacher):
 
     def _prompt_suffix(self, ids: list[int]) -> list[int]:
         return ids if ids[-1] == self.space else [*ids, self.space]
-
-    def _suffix_description(self) -> str:
-        return "space token (if missing); then, in forward, 56 action placeholders (embeddings zeroed) and </s>"
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         """Actions and proprio: BOUNDS_Q99 from lerobot's stats."""
@@ -239,7 +212,7 @@ class OftTeacher(PrismaticTeacher):
         targets = n + prefix - 1 + torch.arange(K, device=ids.device)[None]
         return LlmInputs(embeds=embeds, valid=valid, token_ids=token_ids, targets=targets)
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def forward(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """(56, D) action hidden states (bf16) and the head's (8, 7) actions (float32) per row."""
         full, seq = self.hidden_states(batch)

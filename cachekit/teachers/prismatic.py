@@ -11,9 +11,10 @@ This module holds those parts and everything the two families share around them:
 - ``prepare``: resize / centre crop to uint8 frames, tokenize and pad, BOUNDS_Q99 action targets;
 - ``collate``: each camera -> ``(B, 3 * towers, S, S)`` float, normalized with each tower's mean/std
   (the 6-channel ``pixel_values`` layout of OpenVLA's HF port);
-- weights: seeded random init for presets, lazy load on first use, checkpoints as HF-style
-  directories (``config.json`` + ``model.safetensors`` + tokenizer files) via :func:`save_teacher`
-  and :func:`load_checkpoint`; the weights digest is xxh3-128 over the safetensors bytes.
+- weights: seeded random init for presets, lazy load on first use; checkpoints are HF-style
+  directories (``config.json`` + ``model.safetensors`` + tokenizer files) written and read by
+  :mod:`cachekit.teachers.checkpoint` (re-exported here); the weights digest is xxh3-128 over the
+  safetensors bytes.
 
 Attention goes through an explicit 4-D additive mask (:func:`attention_bias`): transformers 5.5
 returns a 4-D mask unchanged from ``create_causal_mask``, so one code path gives OFT's
@@ -24,10 +25,8 @@ transformers and timm are imported lazily (importing them costs seconds; listing
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
+from abc import abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,32 +36,35 @@ import numpy as np
 import torch
 import xxhash
 from PIL import Image
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
 from ..errors import TeacherError
 from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
+from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
+from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
 from .synthetic import prompt_for
 
-__all__ = [
-    "CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
-    "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
-    "SPACE_TOKEN", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer", "file_digest",
-    "load_checkpoint", "save_teacher", "state_dict_bytes",
-]
+__all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
+           "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
+           "SPACE_TOKEN", "TINY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
+           "dinosiglip_towers", "file_digest", "load_checkpoint", "save_teacher", "state_dict_bytes"]
 
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
 #: SentencePiece's lone-space piece (id 29871 in Llama-2): OpenVLA appends it after "Out:".
 SPACE_TOKEN = "\u2581"
 DINO_MEAN, DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 SIGLIP_MEAN, SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
 _FRAME_CODEC = CodecSpec(name="blosc-lz4", level=5, shuffle="none")
-_CHUNK = 8 << 20  # bytes per read when hashing weights
 #: Family name (``config.json``'s ``cachekit_family``) -> teacher class; filled by subclasses.
 FAMILIES: dict[str, type[PrismaticTeacher]] = {}
+#: Words of the presets' offline tokenizer: the prompt template, the toy tasks, common LIBERO words.
+TINY_WORDS = tuple(dict.fromkeys(
+    "In : What action should the robot take to ? Out <act>".split() + " ".join(TASKS).split()
+    + ("pick up put place it on in into the a and of top bottom left right front back open close turn push drawer "
+       "cabinet bowl plate mug basket stove microwave black white red wooden ketchup butter cream cheese soup sauce "
+       "bottle book caddy box tray rack middle both . ,").split()))
 
 
 # -- configuration -------------------------------------------------------------------------------
@@ -117,6 +119,20 @@ class LlmConfig(_Config):
 #: Llama-2-7B at its own vocabulary: 6,738,415,616 parameters with embeddings and LM head.
 LLAMA2_7B = LlmConfig(vocab_size=32000, hidden_size=4096, intermediate_size=11008, num_hidden_layers=32,
                       num_attention_heads=32, num_key_value_heads=32)
+
+
+def dinosiglip_towers(dino: tuple[int, int, int], siglip: tuple[int, int, int], patch: int) -> tuple[VisionTowerConfig, VisionTowerConfig]:
+    """DINOv2-reg and SigLIP towers, each ``(embed_dim, depth, heads)``, with their upstream structure (timm's
+    ``vit_large_patch14_reg4_dinov2`` and ``vit_so400m_patch14_siglip_224`` at (1024, 24, 16) and (1152, 27, 16))."""
+    return (VisionTowerConfig(name="dino", embed_dim=dino[0], depth=dino[1], num_heads=dino[2], patch_size=patch, reg_tokens=4,
+                              no_embed_class=True, init_values=1e-5, mean=DINO_MEAN, std=DINO_STD),
+            VisionTowerConfig(name="siglip", embed_dim=siglip[0], depth=siglip[1], num_heads=siglip[2], mlp_ratio=3.7362,
+                              patch_size=patch, class_token=False, global_pool="map", mean=SIGLIP_MEAN, std=SIGLIP_STD))
+
+
+#: The tiny presets' Llama: D = 64, 2 blocks of 4 heads.
+TINY_LLM = LlmConfig(vocab_size=128, hidden_size=64, intermediate_size=172, num_hidden_layers=2, num_attention_heads=4,
+                     num_key_value_heads=4, max_position_embeddings=512)
 
 
 class PrismaticConfig(_Config):
@@ -281,36 +297,6 @@ def build_word_tokenizer(words: Sequence[str]) -> Any:
     return PreTrainedTokenizerFast(tokenizer_object=tok, bos_token="<s>", eos_token="</s>", unk_token="<unk>", pad_token="<pad>")
 
 
-# -- weights -------------------------------------------------------------------------------------
-
-
-def state_dict_bytes(model: nn.Module) -> bytes:
-    """The safetensors serialization of ``model``'s state dict: what :func:`save_teacher` writes."""
-    from safetensors.torch import save
-
-    return save({k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}, metadata={"format": "pt"})
-
-
-def file_digest(path: Path) -> str:
-    """xxh3-128 (hex) of a file, streamed in 8 MiB reads."""
-    h = xxhash.xxh3_128()
-    with open(path, "rb") as f:
-        while chunk := f.read(_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _rebuild_rotary(model: nn.Module, device: torch.device) -> None:
     """Non-persistent RoPE buffers are not in the checkpoint: recompute them after a meta-device load."""
     from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
@@ -346,6 +332,11 @@ class PrismaticTeacher(Teacher):
     family: ClassVar[str]
     config_cls: ClassVar[type[PrismaticConfig]]
     cameras: ClassVar[tuple[str, ...]]
+    needs_state: ClassVar[bool] = False
+    #: Bidirectional (OFT) or causal (CogACT) attention over the non-pad tokens.
+    causal: ClassVar[bool]
+    #: What the family appends to the tokenized prompt (recorded in the preprocessing config).
+    suffix_description: ClassVar[str]
     #: Named presets of the family -> (config, may be materialized with random weights).
     presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {}
 
@@ -374,7 +365,7 @@ class PrismaticTeacher(Teacher):
             problems.append(f"{len(tokenizer)} tokens but llm.vocab_size is {config.llm.vocab_size}")
         if problems:
             raise TeacherError(f"teacher {name}: unusable tokenizer: {'; '.join(problems)}")
-        self.spec = TeacherSpec(family=self.family, cameras=self.cameras, needs_state=self._needs_state(), state_dim=8,
+        self.spec = TeacherSpec(family=self.family, cameras=self.cameras, needs_state=self.needs_state, state_dim=8,
                                 action_horizon=config.action_horizon, action_dim=config.action_dim, arrays=tuple(self._arrays()))
 
     @classmethod
@@ -387,8 +378,8 @@ class PrismaticTeacher(Teacher):
 
     @classmethod
     def preset_tokenizer(cls, config: PrismaticConfig) -> Any:
-        """The tokenizer a preset without a checkpoint uses."""
-        raise NotImplementedError
+        """No Llama tokenizer exists offline: presets (the 7B planning ones too) use the word-level one."""
+        return build_word_tokenizer(TINY_WORDS)
 
     def __getstate__(self) -> dict[str, Any]:  # workers get config and tokenizer, never the weights
         state = dict(self.__dict__)
@@ -396,9 +387,6 @@ class PrismaticTeacher(Teacher):
         return state
 
     # -- family hooks ------------------------------------------------------------------------------
-
-    def _needs_state(self) -> bool:
-        return False
 
     def _arrays(self) -> list[ArraySpec]:
         S, T, c = self.config.image_size, self.config.max_prompt_tokens, self.config
@@ -414,16 +402,17 @@ class PrismaticTeacher(Teacher):
             ArraySpec(name="targets/action_is_pad", dtype="bool", row_shape=(c.action_horizon,), chunk_rows=16, description="True past the episode's end"),
         ]
 
+    @abstractmethod
     def _prompt_suffix(self, ids: list[int]) -> list[int]:
-        """Tokens appended after the tokenized prompt (OFT: the space; CogACT: space and </s>)."""
-        raise NotImplementedError
+        """``ids`` with the family's tokens appended (OFT: the space; CogACT: space and </s>)."""
 
+    @abstractmethod
     def _new_model(self) -> nn.Module:
-        raise NotImplementedError
+        """The family's policy module (random init under the caller's RNG / device)."""
 
+    @abstractmethod
     def llm_inputs(self, batch: Mapping[str, torch.Tensor]) -> LlmInputs:
         """The LLM input sequence of a collated batch (on the model's device)."""
-        raise NotImplementedError
 
     # -- prompts -----------------------------------------------------------------------------------
 
@@ -461,13 +450,10 @@ class PrismaticTeacher(Teacher):
         return {"image_size": c.image_size, "resize": f"PIL {c.resize}", "center_crop_scale": c.center_crop_scale,
                 "crop_resize": "PIL bilinear, box = centred sqrt(scale) of each side",
                 "image_normalization": {t.name: {"mean": list(t.mean), "std": list(t.std)} for t in c.vision},
-                "prompt": prompt_for("{instruction}"), "prompt_suffix": self._suffix_description(),
+                "prompt": prompt_for("{instruction}"), "prompt_suffix": self.suffix_description,
                 "tokenizer_digest": xxhash.xxh3_128_hexdigest(self.tokenizer.backend_tokenizer.to_str().encode()),
                 "max_prompt_tokens": c.max_prompt_tokens, "pad_token_id": self.pad, "gripper": c.gripper,
                 "actions": self._bound().config()}
-
-    def _suffix_description(self) -> str:
-        raise NotImplementedError
 
     def prepare_image(self, img: np.ndarray) -> np.ndarray:
         """uint8 (H, W, 3) -> resized (and centre-cropped, resized back) uint8 (S, S, 3)."""
@@ -541,15 +527,14 @@ class PrismaticTeacher(Teacher):
         seq = self.llm_inputs(self._device_batch(batch))
         return self.model.last_hidden(seq.embeds, seq.valid, causal=self.causal), seq
 
-    causal: ClassVar[bool]
-
     # -- weights -----------------------------------------------------------------------------------
 
     @property
     def model(self) -> nn.Module:
         """The model, built (presets) or loaded (checkpoints) on first use, in eval mode on ``device``."""
         if self._model is None:
-            self._model = self._load_model()
+            with torch.inference_mode(False):  # first use is often inside forward: weights must stay normal tensors
+                self._model = self._load_model()
         return self._model
 
     def build_model(self, device: str | torch.device = "cpu") -> nn.Module:
@@ -601,74 +586,3 @@ class PrismaticTeacher(Teacher):
         cfg = self.config.model_dump(mode="json")
         return TeacherProvenance(name=self.name, family=self.family, weights_digest=self.weights_digest(), config=cfg,
                                  config_digest=digest_json(cfg))
-
-
-# -- checkpoints ---------------------------------------------------------------------------------
-
-
-def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite: bool = False) -> Path:
-    """Write ``teacher`` as an HF-style checkpoint directory; ``config.json`` is written last (it marks completeness)."""
-    d = Path(directory)
-    if d.exists() and any(d.iterdir()) and not overwrite:
-        raise TeacherError(f"cannot save teacher to {d}: the directory is not empty (pass overwrite=True)")
-    d.mkdir(parents=True, exist_ok=True)
-    data = state_dict_bytes(teacher.model)
-    _atomic_write(d / WEIGHTS_FILE, data)
-    teacher.tokenizer.save_pretrained(str(d))
-    _atomic_write(d / CONFIG_FILE, json.dumps(teacher.config.model_dump(mode="json"), indent=2).encode())
-    return d
-
-
-def _one_line(e: ValidationError) -> str:
-    return "; ".join(f"{'.'.join(map(str, err['loc'])) or 'config'}: {err['msg']}" for err in e.errors())
-
-
-def load_checkpoint(directory: str | Path, *, device: str | torch.device | None = None) -> PrismaticTeacher:
-    """The teacher saved in ``directory``; every defect is a one-line :class:`TeacherError`. Weights load lazily."""
-    d = Path(directory)
-    if not (d / CONFIG_FILE).is_file():
-        raise TeacherError(f"teacher directory {d} is not a checkpoint: no {CONFIG_FILE}")
-    try:
-        raw = json.loads((d / CONFIG_FILE).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not readable JSON ({e})") from None
-    family = raw.get("cachekit_family") if isinstance(raw, dict) else None
-    if family is None:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} has no 'cachekit_family' (not a cachekit teacher checkpoint)")
-    if family not in FAMILIES:
-        raise TeacherError(f"teacher checkpoint {d}: unknown family {family!r} (known: {', '.join(sorted(FAMILIES))})")
-    cls = FAMILIES[family]
-    missing = [f for f in (WEIGHTS_FILE, "tokenizer.json") if not (d / f).is_file()]
-    if missing:
-        raise TeacherError(f"teacher checkpoint {d}: missing {', '.join(missing)}")
-    try:
-        config = cls.config_cls.model_validate(raw)
-    except ValidationError as e:
-        raise TeacherError(f"teacher checkpoint {d}: invalid {CONFIG_FILE}: {_one_line(e)}") from None
-    from transformers import PreTrainedTokenizerFast
-
-    try:
-        tokenizer = PreTrainedTokenizerFast.from_pretrained(str(d))
-    except (OSError, ValueError, TypeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: cannot load the tokenizer ({e})") from None
-    teacher = cls(config, name=str(d), tokenizer=tokenizer, checkpoint=d, device=device)
-    _check_weights(teacher, d / WEIGHTS_FILE)
-    return teacher
-
-
-def _check_weights(teacher: PrismaticTeacher, path: Path) -> None:
-    """Names and shapes in the safetensors header against the config's model (header only; weights load later)."""
-    from safetensors import SafetensorError, safe_open
-
-    expected = {k: tuple(v.shape) for k, v in teacher.build_model("meta").state_dict().items()}
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-    except (SafetensorError, OSError) as e:
-        raise TeacherError(f"teacher checkpoint {path.parent}: {WEIGHTS_FILE} is not a readable safetensors file ({e})") from None
-    missing = sorted(set(expected) - set(found))
-    extra = sorted(set(found) - set(expected))
-    wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
-    if missing or extra or wrong:
-        parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("missing", missing), ("unexpected", extra), ("mis-shaped", wrong)) if v]
-        raise TeacherError(f"teacher checkpoint {path.parent}: weights do not fit its {CONFIG_FILE}: {', '.join(parts)}")

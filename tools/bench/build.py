@@ -46,7 +46,7 @@ def main() -> None:
         make_toy_dataset(ds, episodes=a.episodes, seed=1)
     teacher = load_teacher(a.teacher)
     source = open_source(str(ds), teacher)
-    teacher.bind(source.stats)
+    teacher.bind(source.role_stats())
     plan = _batches(range(-(-source.rows // a.shard_rows)), a.shard_rows, source.rows, a.batch_size)
 
     def loader() -> torch.utils.data.DataLoader:
