@@ -29,6 +29,19 @@ def cmd_toy_dataset(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_init_teacher(a: argparse.Namespace) -> int:
+    """Save a built-in transformer preset as a checkpoint directory."""
+    from .errors import TeacherError
+    from .teachers import PrismaticTeacher, load_teacher, save_teacher
+
+    teacher = load_teacher(a.preset)
+    if not isinstance(teacher, PrismaticTeacher):
+        raise TeacherError(f"{a.preset} is not a transformer preset (tiny-oft, tiny-cogact); synthetic teachers need no checkpoint")
+    path = save_teacher(teacher, a.out)
+    print(f"saved {a.preset} to {path} (weights {teacher.provenance().weights_digest})")
+    return 0
+
+
 def cmd_build(a: argparse.Namespace) -> int:
     """Run or resume a build."""
     from .build import BuildOptions, build
@@ -138,6 +151,17 @@ def cmd_diff(a: argparse.Namespace) -> int:
     return 0 if rep.identical else 1
 
 
+def cmd_serve(a: argparse.Namespace) -> int:
+    """Serve every complete cache under ROOT over HTTP, read-only, until interrupted."""
+    from pathlib import Path
+
+    from .server import ServerConfig, serve
+
+    serve(ServerConfig(root=Path(a.root), host=a.host, port=a.port, workers=a.workers,
+                       token_file=Path(a.token_file) if a.token_file else None))
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     """The README's first command: toy dataset -> caches for both synthetic teachers -> verify -> info."""
     from .demo import run_demo
@@ -157,10 +181,15 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--image-size", type=int, default=64, help="camera resolution in pixels (default 64, square)")
     t.set_defaults(func=cmd_toy_dataset)
 
+    it = sub.add_parser("init-teacher", help="save a seeded transformer preset (tiny-oft, tiny-cogact) as a checkpoint directory")
+    it.add_argument("preset", help="tiny-oft or tiny-cogact")
+    it.add_argument("out", help="checkpoint directory to create (config.json, model.safetensors, tokenizer)")
+    it.set_defaults(func=cmd_init_teacher)
+
     b = sub.add_parser("build", help="one teacher pass over a LeRobot dataset into a cache")
     b.add_argument("--dataset", required=True, help="LeRobot dataset: a local root, or a repo id (resolved locally, never downloaded)")
     b.add_argument("--root", help="local root of the dataset when --dataset is a repo id")
-    b.add_argument("--teacher", required=True, help="teacher name (synthetic-oft, synthetic-cogact) or checkpoint directory")
+    b.add_argument("--teacher", required=True, help="teacher: checkpoint directory, preset (tiny-oft, tiny-cogact) or synthetic-oft / synthetic-cogact")
     b.add_argument("--out", required=True, help="cache location: a path or fsspec URL; must not exist unless --resume")
     b.add_argument("--resume", action="store_true", help="continue an interrupted build at --out from its last committed shard")
     b.add_argument("--batch-size", type=int, default=8, help="teacher batch size (default 8, OpenVLA-OFT's per-GPU batch); part of the build's identity")
@@ -212,7 +241,15 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--json", action="store_true", help="print JSON")
     d.set_defaults(func=cmd_diff)
 
-    m = sub.add_parser("demo", help="toy dataset -> build (both synthetic teachers) -> verify -> info")
+    s = sub.add_parser("serve", help="serve every complete cache under ROOT over HTTP, read-only; each is a Zarr v3 store")
+    s.add_argument("root", help="directory holding caches (at depth 1 or 2); nothing outside it is ever served")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: loopback only, so exposing caches is a deliberate choice)")
+    s.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
+    s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
+    s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
+    s.set_defaults(func=cmd_serve)
+
+    m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")
     m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")
     m.add_argument("--fresh", action="store_true", help="delete --out first and rebuild everything")
     m.set_defaults(func=cmd_demo)

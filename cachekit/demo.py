@@ -1,8 +1,10 @@
 """The main job on the embedded default: what README's first command runs.
 
-toy LeRobot dataset -> a cache per synthetic teacher (OFT-shaped and CogACT-shaped) -> verify ->
-info. Idempotent: an existing complete cache is verified again rather than rebuilt (``--fresh``
-starts over).
+toy LeRobot dataset -> tiny real teachers saved as checkpoint directories (OFT family: two
+cameras, proprio, bidirectional Llama, 56 hidden states; CogACT family: one camera, causal Llama,
+cognition feature, DiT head) -> a cache per teacher -> verify (storage integrity, then recompute
+with the teacher: bitwise) -> info. Idempotent: complete caches are verified again rather than
+rebuilt (``--fresh`` starts over).
 """
 
 from __future__ import annotations
@@ -12,14 +14,18 @@ from pathlib import Path
 
 from .build import BuildOptions, build
 from .info import cache_info, format_info
+from .recompute import recompute
+from .teachers import load_teacher, save_teacher
 from .toy import make_toy_dataset
 from .verify import verify
 
 __all__ = ["run_demo"]
 
+TEACHERS = ("tiny-oft", "tiny-cogact")
+
 
 def run_demo(out: str | Path, *, fresh: bool = False) -> int:
-    """Run the demo under ``out``; returns 0 when every cache verifies."""
+    """Run the demo under ``out``; returns 0 when every cache verifies and recomputes bitwise."""
     out = Path(out)
     if fresh and out.exists():
         shutil.rmtree(out)
@@ -31,14 +37,22 @@ def run_demo(out: str | Path, *, fresh: bool = False) -> int:
         print(f"== toy dataset -> {dataset}")
         make_toy_dataset(dataset)
     ok = True
-    for teacher in ("synthetic-oft", "synthetic-cogact"):
-        cache = out / f"{teacher}.zarr"
-        print(f"\n== build {teacher} -> {cache}")
-        build(BuildOptions(dataset=str(dataset), teacher=teacher, out=str(cache), resume=True, shard_rows=64, num_workers=2))
+    for preset in TEACHERS:
+        ckpt = out / "teachers" / preset
+        if not (ckpt / "config.json").exists():
+            print(f"\n== teacher {preset} (seeded random init) -> {ckpt}")
+            save_teacher(load_teacher(preset), ckpt, overwrite=True)
+        cache = out / f"{preset}.zarr"
+        print(f"\n== build {ckpt} -> {cache}")
+        build(BuildOptions(dataset=str(dataset), teacher=str(ckpt), out=str(cache), resume=True, shard_rows=32, num_workers=2))
         rep = verify(str(cache))
         print(f"== verify: {'OK' if rep.ok else 'FAILED'} ({rep.shards} shards, fingerprint {rep.recomputed_fingerprint})")
         for p in rep.problems:
             print(f"   {p.array} shard {p.shard}: {p.kind}: {p.detail}")
-        ok &= rep.ok
+        again = recompute(str(cache), str(ckpt))
+        for r in again.arrays:
+            print(f"== recompute {r.array}: {r.differing} of {r.elements} elements differ, max {r.max_ulps} ulps")
+        ok &= rep.ok and again.ok
         print(format_info(cache_info(str(cache))))
+    print(f"\ndemo {'OK' if ok else 'FAILED'}: caches under {out}")
     return 0 if ok else 1

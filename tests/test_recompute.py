@@ -67,3 +67,18 @@ def test_ulps_counts_representable_steps() -> None:
     assert ulps(tiny_neg, pos)[0] == 1
     a = np.array([1.0, 2.0], np.float32)
     assert list(ulps(a, np.nextafter(a, np.float32(3)))) == [1, 1]
+
+
+def test_checkpoint_teacher_end_to_end(toy_root: Path, tmp_path: Path) -> None:
+    ckpt = tmp_path / "teacher"
+    run_cli("init-teacher", "tiny-oft", str(ckpt))
+    assert (ckpt / "config.json").is_file() and (ckpt / "model.safetensors").is_file()
+    assert "not a transformer preset" in run_cli("init-teacher", "synthetic-oft", str(tmp_path / "x"), check=2).stderr
+    out = tmp_path / "c.zarr"
+    run_cli("build", "--dataset", str(toy_root), "--teacher", str(ckpt), "--out", str(out), "--num-workers", "0", "--quiet",
+            "--shard-rows", "16", "--batch-size", "4")
+    res = json.loads(run_cli("verify", str(out), "--recompute", "all", "--teacher", str(ckpt), "--json").stdout)
+    assert res["ok"] and all(a["differing"] == 0 for a in res["arrays"])
+    other = tmp_path / "other"
+    run_cli("init-teacher", "tiny-cogact", str(other))
+    assert "is not the teacher of" in run_cli("verify", str(out), "--recompute", "1", "--teacher", str(other), check=2).stderr
