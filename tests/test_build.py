@@ -277,3 +277,28 @@ def test_prompt_longer_than_the_context_is_refused_before_work(tmp_path: Path) -
     msg = one_line_error(build(ds, tmp_path / "o.zarr", check=2))
     assert "exceed the teacher's context of 64 tokens" in msg
     assert not (tmp_path / "o.zarr").exists()
+
+
+def test_a_rank_that_dies_leaves_a_resumable_cache(oft_cache: Path, toy_root: Path, tmp_path: Path) -> None:
+    import psutil
+
+    out = tmp_path / "ddp-killed.zarr"
+    small = ["--num-workers", "0", "--quiet", "--shard-rows", "8", "--chunk-rows", "8", "--batch-size", "4"]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519", "-m", "cachekit", "build",
+           "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *small]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 180
+        while proc.poll() is None and time.monotonic() < deadline and _journal(out) < 2:
+            time.sleep(0.01)
+        ranks = psutil.Process(proc.pid).children()
+        assert ranks, "torchrun started no rank processes"
+        ranks[-1].send_signal(signal.SIGKILL)  # one rank dies; torchrun tears the other down
+    finally:
+        proc.wait(timeout=120)
+    assert proc.returncode != 0
+    with pytest.raises(IncompleteCacheError):
+        CacheReader(str(out))
+    run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *small, "--resume")
+    assert fingerprint(out) == fingerprint(oft_cache)
