@@ -9,11 +9,10 @@ works on a cache. The numpy side is ``ml_dtypes.bfloat16`` (2 bytes, the exact b
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Literal, Self, TypeGuard
+from typing import TYPE_CHECKING, ClassVar, Literal, Self, TypeGuard
 
 import ml_dtypes
 import numpy as np
-import torch
 from zarr.core.dtype import ZDType, data_type_registry
 from zarr.core.dtype.common import (
     DTypeConfig_V2,
@@ -23,6 +22,9 @@ from zarr.core.dtype.common import (
     check_dtype_spec_no_object_codec_v2,
 )
 from zarr.errors import DataTypeValidationError
+
+if TYPE_CHECKING:  # torch is imported where tensors are made: readers and servers need not load it
+    import torch
 
 __all__ = ["BFloat16", "numpy_dtype", "register_bfloat16", "to_numpy", "to_torch"]
 
@@ -119,6 +121,8 @@ def numpy_dtype(name: str) -> np.dtype:
 
 def to_torch(array: np.ndarray) -> torch.Tensor:
     """A numpy array as a torch tensor without a copy; bfloat16 becomes ``torch.bfloat16`` bit for bit."""
+    import torch
+
     if array.dtype == _BF16:
         return torch.from_numpy(np.ascontiguousarray(array).view(np.uint16)).view(torch.bfloat16)
     return torch.from_numpy(array)
@@ -129,6 +133,8 @@ register_bfloat16()
 
 def to_numpy(tensor: torch.Tensor) -> np.ndarray:
     """A CPU tensor as numpy; ``torch.bfloat16`` becomes ``ml_dtypes.bfloat16`` bit for bit."""
+    import torch
+
     t = tensor.detach().cpu().contiguous()
     if t.dtype == torch.bfloat16:
         return t.view(torch.uint16).numpy().view(_BF16)

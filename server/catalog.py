@@ -11,8 +11,8 @@ Each cache found is checked once per change of its ``zarr.json`` (inode, size, m
 
 * the manifest is parsed and its self-digest checked (:func:`cachekit.reader.parse_manifest`);
 * :class:`~cachekit.reader.CacheReader` refuses it unless it is complete;
-* every array's ``zarr.json`` must match the manifest's ``metadata_digests`` (these are the bytes a
-  Zarr client reads to decode the data it fetches), and the stored row digests of every shard must
+* every metadata document (``zarr.json`` of arrays and groups) must match the manifest's
+  ``metadata_digests`` (these are the bytes a Zarr client reads to decode what it fetches), and the stored row digests of every shard must
   match the manifest's shard fingerprints (``CacheReader.row_digests``).
 
 Shard objects themselves are not re-read at scan time (that is ``cachekit verify``); a client that
@@ -26,7 +26,6 @@ import os
 import stat
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import xxhash
 
@@ -150,11 +149,12 @@ def inspect_cache(name: str, path: str) -> ServedCache | None:
     except (ManifestError, ChecksumError, OSError, ValueError) as e:
         return ServedCache(name, path, "invalid", clean(e), manifest, stamp)
     try:
-        for array, want in manifest.metadata_digests.items():
-            raw = reader.objects.get(f"{array}/zarr.json")
+        for key, want in manifest.metadata_digests.items():  # also checked by row_digests, but a cache may have no shard
+            raw = reader.objects.get(key)
             got = xxhash.xxh3_128_hexdigest(raw) if raw is not None else None
             if got != want:
-                raise ChecksumError("array metadata (zarr.json) does not match the manifest", array=array, expected=want, actual=got)
+                raise ChecksumError(f"metadata {key} does not match the manifest", array=key.removesuffix("/zarr.json"),
+                                    expected=want, actual=got)
         for shard in range(reader.num_shards):
             reader.row_digests(shard)
     except (ChecksumError, ManifestError) as e:
@@ -201,8 +201,3 @@ class Catalog:
     def stale(self, max_age: float) -> bool:
         """True when the last scan is older than ``max_age`` seconds."""
         return time.monotonic() - self.scanned_at > max_age
-
-    @property
-    def root_path(self) -> Path:
-        """The root, as a Path."""
-        return Path(self.root)
