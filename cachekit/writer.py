@@ -71,6 +71,30 @@ def write_manifest(objects: ObjectStore, manifest: Manifest) -> Manifest:
     return sealed
 
 
+_EXPONENT = {"bfloat16": (np.uint16, 0x7F80), "float16": (np.uint16, 0x7C00), "float32": (np.uint32, 0x7F800000),
+             "float64": (np.uint64, 0x7FF0000000000000)}
+_BLOCK = 1 << 20  # elements per block: no full-size temporaries
+
+
+def first_non_finite_row(arr: np.ndarray) -> int | None:
+    """Row (axis 0) of the first NaN or inf in a float array (bf16 included), else None.
+
+    Tests the exponent bits (all ones means inf or NaN) block by block: no float32 copy of a bf16
+    array, and no temporaries the size of the array.
+    """
+    bf16 = arr.dtype == dtypes.numpy_dtype("bfloat16")
+    if arr.dtype.kind != "f" and not bf16 or arr.size == 0:
+        return None
+    uint, mask = _EXPONENT["bfloat16" if bf16 else arr.dtype.name]
+    flat = np.ascontiguousarray(arr).reshape(-1).view(uint)
+    per_row = max(1, arr.size // max(1, arr.shape[0]))
+    for b in range(0, flat.size, _BLOCK):
+        hit = np.flatnonzero((flat[b:b + _BLOCK] & uint(mask)) == uint(mask))
+        if hit.size:
+            return int((b + hit[0]) // per_row)
+    return None
+
+
 def _create_arrays(store: Any, objects: ObjectStore, manifest: Manifest) -> None:
     """Create every array's metadata that does not exist yet (idempotent: resumable creation)."""
     n = len(manifest.arrays)
@@ -93,8 +117,10 @@ class CacheWriter:
         self.manifest = manifest
         self._store = open_store(self.location, read_only=False, storage_options=storage_options)
         self._objects = ObjectStore(self._store)
-        self._arrays = {a.name: zarr.open_array(self._store, path=a.name, mode="r+") for a in manifest.arrays}
-        self._checksums = zarr.open_array(self._store, path=CHECKSUM_ARRAY, mode="r+")
+        # write_empty_chunks lives on the array object, not in its metadata: say it again on reopening
+        keep = {"write_empty_chunks": True}
+        self._arrays = {a.name: zarr.open_array(self._store, path=a.name, mode="r+", config=keep) for a in manifest.arrays}
+        self._checksums = zarr.open_array(self._store, path=CHECKSUM_ARRAY, mode="r+", config=keep)
         self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cachekit-write")
         # Bounded in-flight work: a producer faster than storage blocks instead of filling memory.
         self._slots = threading.BoundedSemaphore(threads + 1)
@@ -199,13 +225,16 @@ class CacheWriter:
                 raise ShapeError(
                     f"{spec.name}, shard {shard}: got {arr.shape} {arr.dtype}, expected {want_shape} {spec.dtype}"
                 )
-            if arr.dtype.kind == "f" or spec.dtype == "bfloat16":
-                bad = ~np.isfinite(arr.astype(np.float32) if spec.dtype == "bfloat16" else arr)
-                if bad.any():
-                    row = start + int(np.argwhere(bad)[0][0])
-                    raise ShapeError(f"{spec.name}: non-finite value (NaN or inf) at row {row} (shard {shard})")
             out[spec.name] = np.ascontiguousarray(arr)
         return out
+
+    def _check_finite(self, shard: int, data: dict[str, np.ndarray]) -> None:
+        """NaN or inf in any float array (bf16 included): an error naming array and row."""
+        start, _ = self.shard_range(shard)
+        for spec in self.manifest.arrays:
+            row = first_non_finite_row(data[spec.name])
+            if row is not None:
+                raise ShapeError(f"{spec.name}: non-finite value (NaN or inf) at row {start + row} (shard {shard})")
 
     def write_shard(self, shard: int, data: Mapping[str, np.ndarray], *, source_digest: str) -> ShardRecord:
         """Store one whole shard of every array, then commit it in the journal. Returns its record."""
@@ -213,6 +242,7 @@ class CacheWriter:
         return self._write(shard, checked, source_digest)
 
     def _write(self, shard: int, data: dict[str, np.ndarray], source_digest: str) -> ShardRecord:
+        self._check_finite(shard, data)  # on the writer's thread: the producer does not wait for it
         start, stop = self.shard_range(shard)
         digests = np.stack([row_digests(data[a.name]) for a in self.manifest.arrays], axis=1)
         for spec in self.manifest.arrays:
@@ -231,8 +261,9 @@ class CacheWriter:
     def submit_shard(self, shard: int, data: Mapping[str, np.ndarray], *, source_digest: str) -> Future[ShardRecord]:
         """Like :meth:`write_shard`, but hashing, encoding and I/O run on the writer's threads.
 
-        Validation happens here, in the caller's thread, so bad data fails fast. Blocks while the
-        writer already has its maximum of shards in flight.
+        Names, shapes and dtypes are checked here, in the caller's thread, so bad data fails fast;
+        the NaN/inf scan runs on the writer's thread (its error surfaces from :meth:`flush`). Blocks
+        while the writer already has its maximum of shards in flight.
         """
         checked = self._check(shard, data)
         self._slots.acquire()

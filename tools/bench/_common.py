@@ -38,7 +38,6 @@ NAMES = list(LAYOUT)
 FRAMES = ("inputs/image_primary", "inputs/image_wrist")
 ROW_BYTES = sum(int(np.prod(s, dtype=np.int64)) * d.itemsize for s, d, _ in LAYOUT.values())
 EPISODE_LEN = 50
-INDEX_OFFSET = 1  # see make_rows
 
 
 def flat_name(name: str) -> str:
@@ -128,15 +127,25 @@ def make_rows(rows: int, seed: int = 0, *, noise: float = 1.0, progress: bool = 
     data["inputs/token_ids"][:] = rng.integers(0, 32000, (rows, 64), dtype=np.int32)
     data["targets/actions"][:] = rng.uniform(-1, 1, (rows, 8, 7)).astype(np.float32)
     r = np.arange(rows, dtype=np.int64)
-    # Offset by INDEX_OFFSET so that no chunk of an index array is all zeros: CacheWriter reopens its
-    # arrays without write_empty_chunks=True, so zarr elides all-zero chunks inside a shard and
-    # CacheReader then rejects the shard ("chunk 0 is absent"). See docs/performance.md.
-    data["index/episode_index"][:] = r // EPISODE_LEN + INDEX_OFFSET
-    data["index/frame_index"][:] = r % EPISODE_LEN + INDEX_OFFSET
-    data["index/source_row"][:] = r + INDEX_OFFSET
+    data["index/episode_index"][:] = r // EPISODE_LEN  # all zeros over the first chunk, as in real data
+    data["index/frame_index"][:] = r % EPISODE_LEN
+    data["index/source_row"][:] = r
     if progress:
         print(f"generated {rows} rows ({rows * ROW_BYTES / 1e9:.2f} GB) in {time.perf_counter() - t:.1f}s", flush=True)
     return data
+
+
+def delivery(x: Any) -> str:
+    """How an array was delivered: ``"mmap view"`` when its memory is a mapping of a file (its bytes
+    need not have been read yet), else ``"in memory"``."""
+    import mmap
+
+    base = x
+    while base is not None:
+        if isinstance(base, (mmap.mmap, np.memmap)):
+            return "mmap view"
+        base = getattr(base, "base", None)
+    return "in memory"
 
 
 def row_digest(x: np.ndarray) -> int:
@@ -153,8 +162,12 @@ def reference_digests(data: dict[str, np.ndarray]) -> dict[str, tuple[int, int, 
 # -- cachekit specs -------------------------------------------------------------------------------
 
 
-def specs(hidden: str, frames: str, chunk_rows: int) -> list[Any]:
-    """cachekit ArraySpecs; ``hidden`` in {none, zstd}, ``frames`` in {none, lz4}; small arrays: none."""
+def specs(hidden: str, frames: str, chunk_rows: int, shard_rows: int) -> list[Any]:
+    """cachekit ArraySpecs; ``hidden`` in {none, zstd}, ``frames`` in {none, lz4}.
+
+    As docs/format.md lays a cache out: rows of >= 16 KiB (hidden, frames) in ``chunk_rows`` chunks;
+    the small arrays (tokens, actions, index) one chunk per shard, uncompressed.
+    """
     from cachekit.schemas import ArraySpec, CodecSpec
 
     codec = {
@@ -163,9 +176,10 @@ def specs(hidden: str, frames: str, chunk_rows: int) -> list[Any]:
         "lz4": CodecSpec(name="blosc-lz4", level=5, shuffle="none"),
     }
     out = []
-    for name, (shape, _, dt) in LAYOUT.items():
+    for name, (shape, dt, mdt) in LAYOUT.items():
+        big = int(np.prod(shape, dtype=np.int64)) * dt.itemsize >= 16 * 1024
         c = codec[hidden] if name == "teacher/hidden" else codec[frames] if name in FRAMES else codec["none"]
-        out.append(ArraySpec(name=name, dtype=dt, row_shape=shape, chunk_rows=chunk_rows, codec=c))
+        out.append(ArraySpec(name=name, dtype=mdt, row_shape=shape, chunk_rows=chunk_rows if big else shard_rows, codec=c))
     return out
 
 
@@ -232,6 +246,20 @@ def drop_path(path: str) -> None:
         shutil.rmtree(path)
     elif os.path.exists(path):
         os.remove(path)
+
+
+def pressure() -> str:
+    """Load average and the kernel's pressure-stall figures (share of the last 60 s in which some
+    task waited for CPU / IO / memory): how busy the machine was apart from this benchmark."""
+    out = [f"load average {os.getloadavg()[0]:.2f}"]
+    for res in ("cpu", "io", "memory"):
+        try:
+            with open(f"/proc/pressure/{res}") as f:
+                some = f.readline().split()
+            out.append(f"{res} pressure {float(some[2].split('=')[1]):.0f}%")
+        except (OSError, IndexError, ValueError):
+            pass
+    return ", ".join(out)
 
 
 def machine() -> str:

@@ -6,11 +6,13 @@ What it measures
     OFT-shaped rows (~760 KB each): ``teacher/hidden`` (56, 4096) bf16 (bf16 of N(0,1) noise),
     ``inputs/image_primary`` and ``inputs/image_wrist`` (224, 224, 3) uint8 (rendered-looking scenes:
     gradients, shaded discs, mild noise), ``inputs/token_ids`` (64,) int32, ``targets/actions`` (8, 7)
-    float32 and three int64 index columns. The same rows are written once in every format, then each
-    reader makes one untimed warm-up pass (warm page cache) and ``--repeats`` timed sequential passes
-    in this one process; the best pass is reported as rows/s and GB/s of logical row bytes. Every pass
-    must deliver every row, and rows 0, N/2 and N-1 of every array must match the source bit for bit
-    (xxh3-64 of the bytes), so no reader is timed reading nothing.
+    float32 and three int64 index columns. The same rows are written once in every format; then
+    every reader makes one untimed warm-up pass (warm page cache) and ``--repeats`` timed sequential
+    passes in this one process, interleaved in rounds (one pass of each reader per round) so that
+    outside load hits all readers alike. The best pass is reported as rows/s and GB/s of logical row
+    bytes (760 KB/row), with the process CPU time of that pass (all threads). Every pass must deliver
+    every row, and rows 0, N/2 and N-1 of every array must match the source bit for bit (xxh3-64 of
+    the bytes), so no reader is timed reading nothing.
 
     Readers (all deliver numpy arrays in process memory):
       ck-<variant>         cachekit ``CacheReader.read_shard`` over all shards, verify=True (default)
@@ -24,9 +26,11 @@ What it measures
                            (its default casts integer arrays to int64), ``iter(batch_size=S)``
       hf-native            the same with ``with_format("numpy", dtype=None)`` (native dtypes)
 
-    cachekit variants (small arrays are always uncompressed):
-      none   hidden none,      frames none                       (the default CodecSpec)
-      lz4    hidden none,      frames blosc-lz4 level 5, shuffle none
+    cachekit variants (hidden and frames in ``--chunk-rows`` chunks; the small arrays one chunk per
+    shard, uncompressed, as docs/format.md lays a cache out):
+      none   hidden none,       frames none                      (CodecSpec's default everywhere)
+      lz4    hidden none,       frames blosc-lz4 level 5, shuffle none   (what `cachekit build`
+                                writes today: the teachers' frame codec, docs/format.md)
       zstd   hidden zstd lvl 3, frames none
 
     The peers store bf16 as its uint16 bits (none of them has a bf16 type); batches are
@@ -34,18 +38,20 @@ What it measures
 
 How to run
     /work/main/.venv/bin/python -m pip install --no-deps -r tools/bench/requirements.txt   # MDS
-    /work/main/.venv/bin/python tools/bench/read.py                  # defaults: 2000 rows, ~4 min
+    /work/main/.venv/bin/python tools/bench/read.py                  # defaults: 2000 rows, ~3-4 min
     /work/main/.venv/bin/python tools/bench/read.py --rows 512 --only ck-none,memmap,ts-none
     /work/main/.venv/bin/python tools/bench/read.py --profile ck-none   # cProfile of one pass
 
-    Data goes under ``--workdir`` (default /tmp/cachekit-bench; ~7 x rows x 760 KB of disk) and is
-    removed at the end unless ``--keep``.
+    Data goes under ``--workdir`` (default /tmp/cachekit-bench; ~7.5 x rows x 760 KB of disk,
+    11.5 GB at 2000 rows) and is removed at the end unless ``--keep``. All stores stay in the page
+    cache together (~12 GB at 2000 rows): leave that much RAM free, or lower ``--rows``.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import os
 import pstats
@@ -78,10 +84,13 @@ class Probe:
         self.want = {0: 0, rows // 2: 1, rows - 1: 2}
         self.n = 0
         self.nbytes = 0
+        self.kind = ""  # how the first batch's teacher/hidden was delivered (C.delivery)
         self.seen: dict[str, list[int | None]] = {k: [None, None, None] for k in C.NAMES}
 
     def batch(self, start: int, arrays: dict[str, np.ndarray]) -> None:
         n = len(arrays[C.NAMES[0]])
+        if not self.kind:
+            self.kind = C.delivery(arrays["teacher/hidden"])
         for k in C.NAMES:
             self.nbytes += arrays[k].nbytes
         for r, slot in self.want.items():
@@ -91,6 +100,8 @@ class Probe:
         self.n += n
 
     def row(self, i: int, arrays: dict[str, Any]) -> None:
+        if not self.kind:
+            self.kind = C.delivery(arrays["teacher/hidden"])
         for k in C.NAMES:
             self.nbytes += np.asarray(arrays[k]).nbytes
         slot = self.want.get(i)
@@ -129,7 +140,7 @@ def _unflat(d: dict[str, Any], suffix: str = "") -> dict[str, Any]:
 
 def build_cachekit(path: str, data: dict[str, np.ndarray], variant: str, a: argparse.Namespace) -> None:
     hidden, frames = VARIANTS[variant]
-    C.write_cachekit(path, data, C.specs(hidden, frames, a.chunk_rows), a.shard_rows)
+    C.write_cachekit(path, data, C.specs(hidden, frames, a.chunk_rows, a.shard_rows), a.shard_rows)
 
 
 def pass_cachekit(path: str, verify: bool, rows: int) -> Callable[[], Probe]:
@@ -319,8 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rows", type=int, default=2000, help="rows to write and read (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard / batch (default 256)")
-    ap.add_argument("--chunk-rows", type=int, default=16, help="cachekit rows per chunk (default 16)")
-    ap.add_argument("--repeats", type=int, default=3, help="timed passes per reader after one warm-up; best is reported")
+    ap.add_argument("--chunk-rows", type=int, default=16, help="cachekit rows per chunk of hidden and frames (default 16)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed rounds (one pass of every reader each) after a warm-up round; best is reported")
     ap.add_argument("--variants", default="none,lz4,zstd", help="cachekit codec variants (none,lz4,zstd)")
     ap.add_argument("--only", default="", help="comma list of reader names to run (default: all)")
     ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels (default 1.0)")
@@ -345,15 +356,16 @@ def main(argv: list[str] | None = None) -> int:
     work = os.path.join(a.workdir, "read")
     C.drop_path(work)
     os.makedirs(work, exist_ok=True)
-    need = int(a.rows * C.ROW_BYTES * (len(variants) + 4) * 1.1)
+    need = int(a.rows * C.ROW_BYTES * (len(variants) + 4.5) * 1.1)  # HF Arrow is ~1.5x the logical bytes
     free = shutil.disk_usage(work).free
     if free < need:
         print(f"not enough disk under {work}: need ~{need / 1e9:.1f} GB, {free / 1e9:.1f} GB free (use --rows or --workdir)")
         return 2
 
-    print(f"machine: {C.machine()}; load average {os.getloadavg()[0]:.2f}")
+    print(f"machine: {C.machine()}")
+    print(f"at start: {C.pressure()}")
     print(f"rows {a.rows} x {C.ROW_BYTES} B ({a.rows * C.ROW_BYTES / 1e9:.2f} GB), shard {a.shard_rows} rows, chunk {a.chunk_rows} rows, "
-          f"best of {a.repeats} after 1 warm-up, frame noise {a.frame_noise}", flush=True)
+          f"best of {a.repeats} rounds after 1 warm-up round, frame noise {a.frame_noise}", flush=True)
     data = C.make_rows(a.rows, a.seed, noise=a.frame_noise)
     ref = C.reference_digests(data)
 
@@ -380,49 +392,84 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  wrote {fmt:8s} {C.du(path) / 1e9:6.2f} GB in {built[fmt]:5.1f}s", flush=True)
         return path
 
-    results: dict[str, C.Result] = {}
+    # Build every store first, then time in rounds: round 0 is the warm-up pass of every reader,
+    # rounds 1..repeats time one pass of each reader in turn. Interleaving spreads any outside load
+    # over all readers alike instead of penalising whichever ran during a burst.
+    fns: dict[str, Callable[[], Probe]] = {}
+    closers: list[Callable[[], None]] = []
     for name in readers:
-        close = None
         if name.startswith("ck-"):
             v = name.split("-")[1]
-            fn = pass_cachekit(ensure(f"ck-{v}"), not name.endswith("-noverify"), a.rows)
+            fns[name] = pass_cachekit(ensure(f"ck-{v}"), not name.endswith("-noverify"), a.rows)
         elif name == "memmap":
-            fn = pass_memmap(ensure("memmap"), a.rows, a.shard_rows)
+            fns[name] = pass_memmap(ensure("memmap"), a.rows, a.shard_rows)
         elif name.startswith("zarr-"):
-            fn = pass_zarr(ensure(f"ck-{name[5:]}"), a.rows, a.shard_rows)
+            fns[name] = pass_zarr(ensure(f"ck-{name[5:]}"), a.rows, a.shard_rows)
         elif name.startswith("ts-"):
-            fn = pass_tensorstore(ensure(f"ck-{name[3:]}"), a.rows, a.shard_rows)
-        elif name == "mds":
-            fn, close = pass_mds(ensure("mds"), a.rows, a.shard_rows)
+            fns[name] = pass_tensorstore(ensure(f"ck-{name[3:]}"), a.rows, a.shard_rows)
         elif name == "wds":
-            fn = pass_wds(ensure("wds"), a.rows)
+            fns[name] = pass_wds(ensure("wds"), a.rows)
         elif name in ("hf", "hf-native"):
-            fn = pass_hf(ensure("hf"), a.rows, a.shard_rows, native=name == "hf-native")
-        else:
+            fns[name] = pass_hf(ensure("hf"), a.rows, a.shard_rows, native=name == "hf-native")
+        elif name != "mds":
             raise SystemExit(f"unknown reader {name}")
-        times, cpus, probe = C.timed(fn, a.repeats)
-        probe.check(name, ref)
-        note = "delivers int64 for integer columns" if name == "hf" else ""
-        results[name] = C.Result(name, a.rows, times, note, cpus)
+    if "mds" in readers:
+        ensure("mds")
+    del data  # only the reference digests are needed from here on
+    if "mds" in readers:
+        fns["mds"], close = pass_mds(os.path.join(work, "mds"), a.rows, a.shard_rows)
+        closers.append(close)
+        fns = {n: fns[n] for n in readers}
+
+    walls: dict[str, list[float]] = {n: [] for n in fns}
+    cpus: dict[str, list[float]] = {n: [] for n in fns}
+    kb_row: dict[str, float] = {}
+    kinds: dict[str, str] = {}
+    for rnd in range(a.repeats + 1):
+        load = C.pressure()
+        for name, fn in fns.items():
+            gc.collect()
+            c, t = time.process_time(), time.perf_counter()
+            probe = fn()
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            probe.check(name, ref)  # every pass, warm-up included, must deliver the source rows
+            kb_row[name] = probe.nbytes / a.rows / 1e3
+            kinds[name] = probe.kind
+            if rnd:
+                walls[name].append(wall)
+                cpus[name].append(cpu)
+        label = "warm-up" if rnd == 0 else f"round {rnd}/{a.repeats}"
+        print(f"  {label}: done ({load} at its start)", flush=True)
+
+    results: dict[str, C.Result] = {}
+    for name in fns:
+        notes = [kinds[name]]
+        if name == "hf":
+            notes.append("integer columns widened to int64")
+        if kinds[name] == "mmap view" and name.endswith("-noverify"):
+            notes.append("bytes not read by the reader")
+        results[name] = C.Result(name, a.rows, walls[name], "; ".join(notes), cpus[name])
         print(f"  {name:18s} {results[name].rows_per_s:8.0f} rows/s {results[name].gb_per_s:6.2f} GB/s  "
-              f"passes {', '.join(f'{t:.2f}s' for t in times)}  (delivered {probe.nbytes / a.rows / 1e3:.0f} KB/row)", flush=True)
-        if a.profile == name:
-            prof = cProfile.Profile()
-            prof.enable()
-            fn()
-            prof.disable()
-            s = io.StringIO()
-            pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(18)
-            print(s.getvalue())
-        if close:
-            close()
+              f"passes {', '.join(f'{t:.2f}s' for t in walls[name])}  (delivered {kb_row[name]:.0f} KB/row)", flush=True)
+    if a.profile in fns:
+        prof = cProfile.Profile()
+        prof.enable()
+        fns[a.profile]()
+        prof.disable()
+        s = io.StringIO()
+        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(18)
+        print(f"cProfile of one {a.profile} pass (main thread only):")
+        print(s.getvalue())
+    for close in closers:
+        close()
 
     # -- report ----------------------------------------------------------------------------------
     print()
     print(f"## Sequential read, {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, chunk {a.chunk_rows}, one process, warm page cache")
     print(C.table(
-        [[r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{r.best_cpu:.2f}", r.note] for r in results.values()],
-        ["reader", "rows/s", "GB/s", "best pass s", "CPU s (all threads)", "note"],
+        [[r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{sorted(r.times)[len(r.times) // 2]:.2f}", f"{r.best_cpu:.2f}", r.note]
+         for r in results.values()],
+        ["reader", "rows/s", "GB/s", "best pass s", "median pass s", "CPU s of best (all threads)", "hidden delivered as"],
     ))
 
     sizes = []
@@ -460,18 +507,19 @@ def main(argv: list[str] | None = None) -> int:
     lines = []
     for v in variants:
         ck = rps(f"ck-{v}")
+        tag = f"ck-{v}" + (" (build default)" if v == "lz4" else "")
         if ck is None:
             continue
         if peers:
             best_name = max(peers, key=peers.get)
             r = ck / peers[best_name]
-            lines.append([f"ck-{v} / best of MDS, WDS, HF ({best_name})", f"{r:.2f}x", ">= 3x", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
+            lines.append([f"{tag} / best of MDS, WDS, HF ({best_name})", f"{r:.2f}x", ">= 3x", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
         if rps("hf-native"):
             r = ck / rps("hf-native")
-            lines.append([f"ck-{v} / hf-native (HF with native dtypes)", f"{r:.2f}x", "(>= 3x)", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
+            lines.append([f"{tag} / hf-native (HF with native dtypes)", f"{r:.2f}x", "(>= 3x)", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
         if rps("memmap"):
             r = ck / rps("memmap")
-            lines.append([f"ck-{v} / memmap", f"{r:.2f}", ">= 0.40", "met" if r >= 0.4 else f"missed ({r / 0.4:.0%} of target)"])
+            lines.append([f"{tag} / memmap", f"{r:.2f}", ">= 0.40", "met" if r >= 0.4 else f"missed ({r / 0.4:.0%} of target)"])
         if rps(f"ck-{v}-noverify"):
             lines.append([f"ck-{v} / ck-{v}-noverify (cost of verification)", f"{ck / rps(f'ck-{v}-noverify'):.2f}", "", ""])
         if rps(f"ts-{v}"):
@@ -481,7 +529,7 @@ def main(argv: list[str] | None = None) -> int:
         print("## Ratios (rows/s over rows/s)")
         print(C.table(lines, ["ratio", "value", "target", "status"]))
 
-    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
+    print(f"\nat the end: {C.pressure()}")
     if not a.keep:
         C.drop_path(work)
     return 0

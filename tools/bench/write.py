@@ -3,7 +3,9 @@ side in one run.
 
 What it measures
     The rows of tools/bench/read.py (~760 KB each; bf16 hidden states, two rendered uint8 frames,
-    token ids, actions, index columns), all in memory before timing starts.
+    token ids, actions, index columns), all in memory before timing starts, written with each
+    ``--variants`` codec set (read.py's docstring lists them; default ``lz4,none``: frames
+    blosc-lz4 level 5 without shuffle as ``cachekit build`` writes them, then all uncompressed).
 
       writer           the public path: ``CacheWriter.create`` + ``submit_shard`` for every shard
                        + ``finish`` (the writer's own 2 threads), rows/s end to end
@@ -11,6 +13,8 @@ What it measures
       validate         ``CacheWriter._check`` alone over every shard (shape/dtype checks and the
                        non-finite scan of float arrays, which widens bf16 to float32): it runs on the
                        caller's thread inside ``submit_shard``, before any work is handed off
+      reference: bitwise finite scan  not cachekit code: the same non-finite check done on bf16's
+                       exponent bits (and np.isfinite for float32) in 1 Mi-element blocks
       fingerprint      ``cachekit.fingerprint.row_digests`` over every array of every shard alone
       zarr-encode+io   zarr-python ``array[start:stop] = data`` for every array of every shard into a
                        fresh cache, arrays opened as the writer opens them (``mode="r+"``, so zarr's
@@ -19,8 +23,10 @@ What it measures
       np.save          one ``np.save`` per array per shard of the same data: the raw-I/O reference
 
     Everything but ``writer`` runs on one thread. Each path is timed ``--repeats`` times into a
-    fresh folder (``os.sync()`` between runs, untimed, so no run pays for another's writeback);
-    the best run is reported. Writes land in the page cache (no fsync anywhere, as in cachekit).
+    fresh folder (``os.sync()`` between runs, untimed, so no run pays for another's writeback), in
+    rounds (one run of every path per round) so that outside load hits all paths alike; the best
+    run is reported. Writes land in the page cache (no fsync anywhere, as in cachekit). For
+    validate and zarr-encode+io only the loop over shards is timed, not creating the arrays.
 
 How to run
     /work/main/.venv/bin/python tools/bench/write.py                  # defaults: 2000 rows, ~2 min
@@ -62,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rows", type=int, default=2000, help="rows to write (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256)")
-    ap.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk (default 16)")
+    ap.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of hidden and frames (default 16)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per path; best is reported")
     ap.add_argument("--threads", type=int, default=2, help="CacheWriter threads (default 2, the writer's default)")
-    ap.add_argument("--variants", default="none", help="codec variants (none,lz4,zstd; default none = default CodecSpec)")
+    ap.add_argument("--variants", default="lz4,none", help="codec variants (none,lz4,zstd; default lz4,none: what cachekit build writes, then all uncompressed)")
     ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", default="/tmp/cachekit-bench")
@@ -85,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"not enough disk under {work}: need ~{need / 1e9:.1f} GB, {free / 1e9:.1f} GB free")
         return 2
 
-    print(f"machine: {C.machine()}; load average {os.getloadavg()[0]:.2f}")
+    print(f"machine: {C.machine()}")
+    print(f"at start: {C.pressure()}")
     print(f"rows {a.rows} x {C.ROW_BYTES} B ({a.rows * C.ROW_BYTES / 1e9:.2f} GB), shard {a.shard_rows} rows, "
           f"chunk {a.chunk_rows} rows, best of {a.repeats}", flush=True)
     data = C.make_rows(a.rows, a.seed, noise=a.frame_noise)
@@ -98,25 +105,25 @@ def main(argv: list[str] | None = None) -> int:
         os.sync()
         return path
 
-    def run(name: str, fn: Callable[[str], object]) -> C.Result:
-        times, cpus = [], []
-        for _ in range(a.repeats):
-            path = fresh()
-            gc.collect()
-            c = time.process_time()
-            t = time.perf_counter()
-            fn(path)
-            times.append(time.perf_counter() - t)
-            cpus.append(time.process_time() - c)
-        r = C.Result(name, a.rows, times, cpu=cpus)
-        print(f"  {name:26s} {r.rows_per_s:8.0f} rows/s {r.gb_per_s:6.2f} GB/s  runs {', '.join(f'{t:.2f}s' for t in times)}", flush=True)
-        return r
+    def finite_bits(x: np.ndarray) -> bool:
+        """A reference non-finite scan (not cachekit code): bf16 by its exponent bits, float32 with
+        np.isfinite, both in blocks of 1 Mi elements so temporaries stay in cache."""
+        flat = x.reshape(-1)
+        step = 1 << 20
+        for i in range(0, flat.size, step):
+            blk = flat[i:i + step]
+            if blk.dtype == C.BF16:
+                if ((blk.view(np.uint16) & 0x7F80) == 0x7F80).any():
+                    return False
+            elif not np.isfinite(blk).all():
+                return False
+        return True
 
     all_results: dict[str, dict[str, C.Result]] = {}
     for v in [x for x in a.variants.split(",") if x]:
-        spec_list = C.specs(*VARIANTS[v], a.chunk_rows)
-        res: dict[str, C.Result] = {}
-        print(f"variant {v}:")
+        spec_list = C.specs(*VARIANTS[v], a.chunk_rows, a.shard_rows)
+        floats = [sp.name for sp in spec_list if sp.dtype in ("bfloat16", "float32")]
+        print(f"variant {v}:", flush=True)
 
         def writer(path: str, sync: bool = False) -> None:
             with CacheWriter.create(path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=a.threads) as w:
@@ -128,28 +135,25 @@ def main(argv: list[str] | None = None) -> int:
                         w.submit_shard(i, part, source_digest="0" * 32)
                 w.finish()
 
-        res["writer"] = run(f"writer ({a.threads} threads)", writer)
-        res["writer-sync"] = run("writer-sync (1 thread)", lambda p: writer(p, sync=True))
-
-        # the components, each alone on this thread
-        probe_path = fresh()
-        w0 = CacheWriter.create(probe_path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=1)
-
-        def validate(_path: str) -> None:
+        def validate(path: str) -> None:
+            w0 = CacheWriter.create(path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=1)
+            t = time.perf_counter()
             for i, s, e in plan:
                 w0._check(i, {k: x[s:e] for k, x in data.items()})
+            w0.close()
+            return time.perf_counter() - t  # only the checks are timed
 
-        res["validate"] = run("validate (_check)", validate)
-        w0.close()
+        def finite_ref(_path: str) -> None:
+            for _, s, e in plan:
+                for k in floats:
+                    assert finite_bits(data[k][s:e])
 
         def fingerprint(_path: str) -> None:
             for _, s, e in plan:
                 for k in C.NAMES:
                     row_digests(data[k][s:e])
 
-        res["fingerprint"] = run("fingerprint (row_digests)", fingerprint)
-
-        def zarr_io(path: str, config: dict | None = None) -> None:
+        def zarr_io(path: str, config: dict | None = None) -> float:
             import zarr
             from zarr.storage import LocalStore
 
@@ -159,12 +163,11 @@ def main(argv: list[str] | None = None) -> int:
             for spec in spec_list:
                 create_content_array(store, spec, a.rows, a.shard_rows)
             arrs = {spec.name: zarr.open_array(store, path=spec.name, mode="r+", config=config) for spec in spec_list}
+            t = time.perf_counter()
             for _, s, e in plan:
                 for k in C.NAMES:
                     arrs[k][s:e] = data[k][s:e]
-
-        res["zarr"] = run("zarr-encode+io", zarr_io)
-        res["zarr-wec"] = run("zarr-encode+io, empty kept", lambda p: zarr_io(p, {"write_empty_chunks": True}))
+            return time.perf_counter() - t  # array creation is not timed
 
         def npsave(path: str) -> None:
             os.makedirs(path)
@@ -173,7 +176,33 @@ def main(argv: list[str] | None = None) -> int:
                     x = data[k][s:e]
                     np.save(os.path.join(path, f"{C.flat_name(k)}.{i}.npy"), x.view(np.uint16) if x.dtype == C.BF16 else x)
 
-        res["npsave"] = run("np.save (raw I/O)", npsave)
+        paths: dict[str, tuple[str, Callable[[str], float | None]]] = {
+            "writer": (f"writer ({a.threads} threads)", writer),
+            "writer-sync": ("writer-sync (1 thread)", lambda p: writer(p, sync=True)),
+            "validate": ("validate (_check)", validate),
+            "finite-ref": ("  reference: bitwise finite scan", finite_ref),
+            "fingerprint": ("fingerprint (row_digests)", fingerprint),
+            "zarr": ("zarr-encode+io", zarr_io),
+            "zarr-wec": ("zarr-encode+io, empty kept", lambda p: zarr_io(p, {"write_empty_chunks": True})),
+            "npsave": ("np.save (raw I/O)", npsave),
+        }
+        # Rounds: one run of every path per round, so outside load hits all paths alike.
+        walls: dict[str, list[float]] = {k: [] for k in paths}
+        cpus: dict[str, list[float]] = {k: [] for k in paths}
+        for rnd in range(a.repeats):
+            load = C.pressure()
+            for key, (_, fn) in paths.items():
+                path = fresh()
+                gc.collect()
+                c, t = time.process_time(), time.perf_counter()
+                inner = fn(path)
+                wall, cpu = time.perf_counter() - t, time.process_time() - c
+                walls[key].append(inner if inner is not None else wall)
+                cpus[key].append(cpu)
+            print(f"  round {rnd + 1}/{a.repeats} done ({load} at its start)", flush=True)
+        res = {k: C.Result(label, a.rows, walls[k], cpu=cpus[k]) for k, (label, _) in paths.items()}
+        for r in res.values():
+            print(f"  {r.name:32s} {r.rows_per_s:8.0f} rows/s {r.gb_per_s:6.2f} GB/s  runs {', '.join(f'{t:.2f}s' for t in r.times)}", flush=True)
         all_results[v] = res
 
         if a.profile:
@@ -184,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             prof.disable()
             s = io.StringIO()
             pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(20)
+            print("cProfile of one writer-sync run (main thread only; zarr's I/O runs on its event-loop thread):")
             print(s.getvalue())
 
     # -- report ----------------------------------------------------------------------------------
@@ -194,8 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for key, r in res.items():
             share = "" if key.startswith("writer") or key == "npsave" else f"{r.best / e2e:.0%}"
-            rows.append([r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{r.best_cpu:.2f}", share])
-        print(C.table(rows, ["path", "rows/s", "GB/s", "best s", "CPU s (all threads)", "time / writer time"]))
+            cpu = "" if key in ("validate", "zarr", "zarr-wec") else f"{r.best_cpu:.2f}"  # those include untimed setup
+            rows.append([r.name.strip(), f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", cpu, share])
+        print(C.table(rows, ["path", "rows/s", "GB/s", "best s", "CPU s of best (all threads)", "time / writer time"]))
         comp = res["validate"].best + res["fingerprint"].best + res["zarr"].best
         w = res["writer"]
         print()
@@ -205,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             ["fingerprint / zarr-encode+io time", f"{res['fingerprint'].best / res['zarr'].best:.2f}", "fingerprinting is the bottleneck if > 1"],
             ["writer / np.save rows/s", f"{w.rows_per_s / res['npsave'].rows_per_s:.2f}", ""],
         ], ["measure", "value", "note"]))
-    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
+    print(f"\nat the end: {C.pressure()}")
     C.drop_path(work)
     return 0
 
