@@ -2,35 +2,50 @@
 
     from cachekit.dataset import CacheDataset, CacheLoader
 
-    ds = CacheDataset("cache.zarr", arrays=["inputs/", "targets/"])       # SFT: no teacher states
+    ds = CacheDataset("cache.zarr", arrays=["inputs/", "targets/"])     # SFT; KD adds "teacher/hidden"
     ds = CacheDataset("s3://bucket/cache.zarr", storage_options={"endpoint_url": url})
-    loader = CacheLoader(ds, batch_size=32, seed=0, num_workers=4)         # DDP rank/world from torch.distributed
-    for epoch in range(start_epoch, epochs):
+    loader = CacheLoader(ds, batch_size=32, seed=0, num_workers=4)       # rank/world from torch.distributed
+    loader.load_state_dict(ckpt["loader"])                               # optional: exact mid-epoch resume
+    for epoch in range(ckpt_epoch, epochs):
         loader.set_epoch(epoch)
-        for batch in loader:                  # dict name -> tensor (batch, *row_shape); hidden: torch.bfloat16
+        for batch in loader:               # dict name -> tensor (batch, *row_shape); hidden states bfloat16
             ...
-            ckpt["loader"] = loader.state_dict()   # restore with loader.load_state_dict(ckpt["loader"])
-    calib = ds.subset(512, seed=0)            # a fixed, reproducible calibration subset
+            ckpt["loader"] = loader.state_dict()
+    calib = ds.subset(512, seed=0)         # a fixed, reproducible set of rows (e.g. pruning calibration)
 
-``CacheDataset`` is a normal map-style dataset: ``ds[i]`` is a dict of per-row tensors, and
-``ds.__getitems__(indices)`` (which torch's DataLoader calls with each batch) reads the batch at once,
-every needed chunk decoded once, into one tensor per array. It returns a :class:`RowBatch`, a
-sequence of per-row dicts that also holds the collated batch: torch's ``default_collate`` works on it
-(one extra copy), :func:`collate` hands the collated batch through without copying. In a DataLoader
-worker the batch tensors are allocated in shared memory, so sending them to the trainer copies
-nothing either.
+Rows. ``CacheDataset`` is a normal map-style dataset: ``ds[i]`` is a dict of per-row tensors
+(``torch.bfloat16`` for bf16 arrays, bit for bit). ``ds.__getitems__(indices)``, which DataLoader
+calls once per batch, reads the whole batch with each needed chunk decoded once into one tensor per
+array, and returns a :class:`RowBatch`: a sequence of per-row dicts (so torch's ``default_collate``
+works on it, at the cost of a copy) that also holds the collated batch, which :func:`collate` passes
+through as is.
 
-Each process opens its own :class:`~cachekit.reader.CacheReader` on first use (the dataset pickles
-without one, and a forked copy notices the new process id and reopens); nothing is cached beyond the
-dataset instance. A reader that finds another cache fingerprint than the one the dataset was created
-on raises :class:`~cachekit.errors.ChecksumError`: a cache rebuilt in place never mixes rows.
+Processes. Each process opens its own :class:`~cachekit.reader.CacheReader` on first use: the
+dataset pickles without one, and a forked copy sees the new process id and reopens. Nothing is
+cached beyond the dataset instance. A reader that finds another fingerprint than the one the dataset
+was created with raises :class:`~cachekit.errors.ChecksumError`, so a cache rebuilt in place never
+mixes rows.
 
-With :class:`~cachekit.sampler.CacheSampler` (which :class:`CacheLoader` sets up), batches carry
-hints about which shards their worker reads again; the dataset then reads such a shard whole, once,
-and keeps it decoded until its last batch, so each chunk is decoded about once per epoch and a
-worker holds at most about one shuffle window of decoded rows (two while a batch straddles two
-windows). Without hints (any other sampler) it reads chunk by chunk, batch by batch. ``stats``
-counts bytes decoded and delivered per process (read amplification = decoded / delivered).
+Windows. Batches from :class:`~cachekit.sampler.CacheSampler` (which :class:`CacheLoader` sets up)
+say which shards their worker's stream uses again and, at a shard's first batch, every row the
+stream will take from it. The dataset reads those rows once (the whole shard in one object per
+array, or just their chunks for the part of a shard at a stream's edge), keeps them until the
+stream's last batch that uses them, then drops them; a shard used by one batch is read for it alone.
+A worker therefore holds about ``window_shards + 1`` shards of the selected arrays and decodes each
+chunk about once per epoch. With any other sampler every batch is read on its own, each chunk it
+touches decoded once. ``stats`` counts bytes decoded and delivered (:class:`ReadStats`; read
+amplification = decoded / delivered).
+
+Transport. A DataLoader worker normally returns each batch in freshly allocated shared memory, and
+first-touch page faults on it cost more than reading the rows (~0.9 GB/s on the benchmark machine);
+copying it once more in the main process would cost as much again. ``CacheLoader`` instead gives
+each worker a few shared-memory batch slots that it reuses. A worker fills a slot the main process
+has given back and returns a small ``_Delivery``; the main process lends the slot's tensors to the
+trainer as they are (no copy) and gives the slot back through the worker's pipe only once torch
+counts no tensor, view or numpy array referring to it any more. A slot is therefore never rewritten
+while anything can still read it. A trainer that keeps more than a couple of batches gets the
+further ones copied out (so workers never run out of slots), ``pin_memory=True`` copies into pinned
+memory, and a worker that finds no free slot returns ordinary shared-memory tensors.
 """
 
 from __future__ import annotations
@@ -40,13 +55,12 @@ import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, overload
+from typing import Any
 
 import numpy as np
 import torch
 import xxhash
-from torch.utils.data import DataLoader, Dataset, get_worker_info
-from torch.utils.data._utils.collate import default_collate
+from torch.utils.data import DataLoader, Dataset, default_collate, get_worker_info
 
 from . import dtypes
 from .errors import ChecksumError, ConfigError, UnknownArrayError
@@ -69,9 +83,9 @@ class ReadStats:
     rows_delivered: int = 0
     """Rows returned."""
     shards_whole: int = 0
-    """Shards read whole into a window."""
+    """Shards read whole (into a window)."""
     chunk_reads: int = 0
-    """Batches (or parts) read chunk by chunk."""
+    """Reads of chosen rows (their chunks), for a batch or a window."""
     window_bytes: int = 0
     """Decoded bytes held in windows now."""
     peak_window_bytes: int = 0
@@ -97,21 +111,10 @@ class RowBatch(Sequence[dict[str, torch.Tensor]]):
     def __len__(self) -> int:
         return self._n
 
-    @overload
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]: ...
-    @overload
-    def __getitem__(self, i: slice) -> list[dict[str, torch.Tensor]]: ...
-
-    def __getitem__(self, i: int | slice) -> dict[str, torch.Tensor] | list[dict[str, torch.Tensor]]:
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(self._n))]
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:  # type: ignore[override]
         if not -self._n <= i < self._n:
             raise IndexError(i)
         return {k: v[i] for k, v in self.collated.items()}
-
-    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        for i in range(self._n):
-            yield self[i]
 
 
 def collate(batch: Any) -> Any:
@@ -119,6 +122,8 @@ def collate(batch: Any) -> Any:
     collated dict (no copy); anything else goes to torch's ``default_collate``."""
     if isinstance(batch, RowBatch):
         return batch.collated
+    if isinstance(batch, _Delivery):
+        return batch
     return default_collate(batch)
 
 
@@ -188,7 +193,8 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         self._torch_dtype = {n: dtypes.to_torch(np.empty(0, dtypes.numpy_dtype(s.dtype))).dtype for n, s in self.specs.items()}
         self._reader: CacheReader | None = None
         self._pid: int | None = None
-        self._windows: dict[int, dict[int, dict[str, np.ndarray]]] = {}
+        # stream -> shard -> (cache rows held, sorted; None: the whole shard), arrays of those rows
+        self._windows: dict[int, dict[int, tuple[np.ndarray | None, dict[str, np.ndarray]]]] = {}
         self.stats = ReadStats()
 
     def _check_rows(self, rows: Sequence[int] | np.ndarray | None) -> np.ndarray | None:
@@ -243,14 +249,12 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         return pos if self.row_index is None else self.row_index[pos]
 
     def sampling_layout(self) -> SamplingLayout:
-        """What :class:`~cachekit.sampler.CacheSampler` needs: shard of each position, shard sizes, chunking."""
+        """What :class:`~cachekit.sampler.CacheSampler` needs: the shard of each position, shard sizes, identity."""
         S, N = self.shard_rows, self.cache_rows
         rows = np.arange(N, dtype=np.int64) if self.row_index is None else self.row_index
         sizes = np.minimum(S, N - np.arange(self.num_shards, dtype=np.int64) * S)
-        sub = [s.chunk_rows for s in self.specs.values() if s.chunk_rows < S]
         selection = "all" if self.row_index is None else xxhash.xxh3_128_hexdigest(self.row_index.astype("<i8").tobytes())
-        return SamplingLayout(shard_of=rows // S, shard_sizes=sizes, chunk_rows=max(sub) if sub else S,
-                              fingerprint=self.fingerprint, selection=selection)
+        return SamplingLayout(shard_of=rows // S, shard_sizes=sizes, fingerprint=self.fingerprint, selection=selection)
 
     def subset(self, n: int, seed: int = 0) -> CacheDataset:
         """``n`` distinct rows of this dataset chosen from ``seed`` alone (same rows on any machine),
@@ -268,18 +272,23 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not isinstance(index, int | np.integer):
             raise TypeError(f"CacheDataset indices are integers, got {type(index).__name__}")
-        batch = self.__getitems__([int(index)])
-        return {k: v[0] for k, v in batch.collated.items()}
+        return {k: v[0] for k, v in self.fetch([int(index)]).items()}
 
     def __getitems__(self, indices: Sequence[int]) -> RowBatch:
         """The rows at ``indices`` (dataset positions) as one batch; see the module docstring."""
+        out = self.fetch(indices)
+        return RowBatch(out, len(indices))
+
+    def fetch(self, indices: Sequence[int], out: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """The rows at ``indices`` as one tensor per array, written into ``out`` when given (tensors
+        of ``len(indices)`` rows); in a DataLoader worker new tensors are placed in shared memory."""
         reader = self.reader
         rows = self.cache_rows_of(indices)
         n = rows.size
-        shared = get_worker_info() is not None
-        out = {name: (_shared_empty if shared else torch.empty)((n, *self.specs[name].row_shape), dtype=self._torch_dtype[name])
-               for name in self.arrays}
-        views = {name: _np_view(t) for name, t in out.items()}
+        if out is None:
+            alloc = _shared_empty if get_worker_info() is not None else torch.empty
+            out = {name: alloc((n, *self.specs[name].row_shape), dtype=self._torch_dtype[name]) for name in self.arrays}
+        views = {name: _np_view(out[name]) for name in self.arrays}
         hint = indices if isinstance(indices, PlannedBatch) else None
         window = self._windows.setdefault(hint.stream, {}) if hint is not None else None
         S = self.shard_rows
@@ -291,11 +300,9 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
                 direct.append(sel)
                 continue
             if s not in window:
-                window[s] = reader.read_shard(s, self.arrays)
-                self.stats.shards_whole += 1
-                self.stats.bytes_decoded += self._decoded_whole(s)
-            data = window[s]
-            local = rows[sel] - s * S
+                window[s] = self._read_for_window(s, hint.need.get(s))
+            have, data = window[s]
+            local = rows[sel] - s * S if have is None else np.searchsorted(have, rows[sel])
             for name in self.arrays:
                 _gather(views[name], sel, _bits(data[name]), local)
         if window is not None:
@@ -303,6 +310,7 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
             self.stats.peak_window_bytes = max(self.stats.peak_window_bytes, held)
             for s in [s for s in window if s not in hint.hold]:
                 del window[s]
+                self._release(s)
             self.stats.window_bytes = sum(self._window_nbytes(w) for w in self._windows.values())
         if direct:
             sel = np.concatenate(direct)
@@ -311,12 +319,36 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
                 views[name][sel] = _bits(got[name])
             self.stats.chunk_reads += 1
             self.stats.bytes_decoded += self._decoded_chunks(rows[sel])
+            for s in np.unique(shard[sel]).tolist():
+                self._release(s)
         self.stats.rows_delivered += n
         self.stats.bytes_delivered += n * self.row_nbytes
-        return RowBatch(out, n)
+        return out
 
-    def _window_nbytes(self, window: dict[int, dict[str, np.ndarray]]) -> int:
-        return sum(a.nbytes for shard in window.values() for a in shard.values())
+    def _read_for_window(self, shard: int, need: Sequence[int] | None) -> tuple[np.ndarray | None, dict[str, np.ndarray]]:
+        """One read of what a stream takes from ``shard``: the whole shard (one object per array),
+        or, when it takes only part of it, just those rows (each of their chunks decoded once)."""
+        rows = None if need is None else np.unique(self.cache_rows_of(need))
+        if rows is None or rows.size == self._shard_len(shard):
+            self.stats.shards_whole += 1
+            self.stats.bytes_decoded += self._decoded_whole(shard)
+            return None, self.reader.read_shard(shard, self.arrays)
+        self.stats.chunk_reads += 1
+        self.stats.bytes_decoded += self._decoded_chunks(rows)
+        return rows, self.reader.read_indices(rows, self.arrays)
+
+    def _release(self, shard: int) -> None:
+        """Let go of everything this process holds of ``shard``.
+
+        Workaround: CacheReader keeps each shard's parsed index, and that index is a view into the
+        whole shard object it was read with (the page-cache mapping locally, the downloaded bytes for
+        fsspec stores), so without this a worker would end an epoch holding every shard it read.
+        """
+        for name in self.arrays:
+            self.reader._indices.pop((name, shard), None)
+
+    def _window_nbytes(self, window: dict[int, tuple[np.ndarray | None, dict[str, np.ndarray]]]) -> int:
+        return sum(a.nbytes for _, arrays in window.values() for a in arrays.values())
 
     def _shard_len(self, s: int) -> int:
         return min(self.shard_rows, self.cache_rows - s * self.shard_rows)
@@ -338,35 +370,173 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
 
 
 def _gather(dst: np.ndarray, sel: np.ndarray, src: np.ndarray, local: np.ndarray) -> None:
-    """``dst[sel] = src[local]`` with one copy when ``sel`` is a run (sorted batches make it one)."""
-    if sel.size and sel[-1] - sel[0] + 1 == sel.size:
+    """``dst[sel] = src[local]`` in one copy per byte. Large rows go one ``copyto`` each (memcpy speed;
+    numpy's ``take`` and fancy indexing run at a third of it); small rows in one ``take``."""
+    if src[0:1].nbytes >= 4096:
+        for i, j in zip(sel.tolist(), local.tolist(), strict=True):
+            np.copyto(dst[i], src[j])
+    elif sel.size and sel[-1] - sel[0] + 1 == sel.size:
         np.take(src, local, axis=0, out=dst[sel[0]:sel[-1] + 1])
     else:
         dst[sel] = src[local]
 
 
+# -- the loader: reused shared-memory slots (see the module docstring) ---------------------------
+
+
+@dataclass
+class _Delivery:
+    """What a worker returns through the DataLoader: a filled slot (or tensors) and its ReadStats."""
+
+    worker: int
+    slot: int | None
+    n: int
+    tensors: dict[str, torch.Tensor] | None
+    stats: ReadStats
+
+
+# torch's count of references to a storage (tensors and views of it): how the main process knows
+# that the trainer has dropped every tensor of a lent slot. Private in torch; without it slots are
+# copied out instead of lent.
+_storage_refs = getattr(torch._C, "_storage_Use_Count", None)
+
+
+class _Slots:
+    """Per worker: reusable batch buffers in shared memory, and a pipe that gives freed ones back.
+
+    Worker side: :meth:`take` a slot the main process has given back (all are free at first).
+    Main side: :meth:`lend` a filled slot to the trainer as views (no copy) and :meth:`reclaim` it
+    once no tensor refers to it any more, or :meth:`copy_out` it and give it back at once.
+    """
+
+    def __init__(self, dataset: CacheDataset, batch_size: int, workers: int, slots: int):
+        import multiprocessing as mp
+
+        self.buffers = [[_carve(dataset, batch_size) for _ in range(slots)] for _ in range(workers)]
+        self.storages = [[next(iter(b.values())).untyped_storage() for b in w] for w in self.buffers]
+        self.idle_refs = _storage_refs(self.storages[0][0]._cdata) if _storage_refs else None
+        pipes = [mp.Pipe(duplex=False) for _ in range(workers)]
+        self.freed = [r for r, _ in pipes]      # read by worker w
+        self.give_back = [w for _, w in pipes]  # written by the main process
+        self.batch_size = batch_size
+        self.lent: list[tuple[int, int]] = []   # main side: slots the trainer may still hold
+        self._free: set[int] | None = None      # worker side
+        self._pid: int | None = None
+
+    def take(self, worker: int, timeout: float) -> int | None:
+        """A free slot of ``worker`` (called in the worker), or None when none came back in time."""
+        if self._pid != os.getpid():
+            self._free, self._pid = set(range(len(self.buffers[worker]))), os.getpid()
+        conn = self.freed[worker]
+        while conn.poll(0):
+            self._free.add(conn.recv())
+        if not self._free and conn.poll(timeout):
+            self._free.add(conn.recv())
+        return self._free.pop() if self._free else None
+
+    def lend(self, worker: int, slot: int, n: int) -> dict[str, torch.Tensor]:
+        """The batch in a slot as views; the slot stays out until :meth:`reclaim` finds it unreferenced."""
+        self.lent.append((worker, slot))
+        return {k: v[:n] for k, v in self.buffers[worker][slot].items()}
+
+    def held(self, worker: int) -> int:
+        """Slots of ``worker`` lent and not yet reclaimed."""
+        return sum(1 for w, _ in self.lent if w == worker)
+
+    def reclaim(self) -> None:
+        """Give back every lent slot that no tensor refers to any more."""
+        keep = []
+        for w, s in self.lent:
+            if _storage_refs(self.storages[w][s]._cdata) <= self.idle_refs:
+                self.give_back[w].send(s)
+            else:
+                keep.append((w, s))
+        self.lent = keep
+
+    def copy_out(self, worker: int, slot: int, n: int, pin: bool) -> dict[str, torch.Tensor]:
+        """The batch in a slot copied into new tensors (pinned if asked); the slot goes back at once."""
+        out = {}
+        for k, v in self.buffers[worker][slot].items():
+            out[k] = torch.empty((n, *v.shape[1:]), dtype=v.dtype, pin_memory=pin)
+            out[k].copy_(v[:n])
+        self.give_back[worker].send(slot)
+        return out
+
+
+def _carve(dataset: CacheDataset, batch_size: int) -> dict[str, torch.Tensor]:
+    """One batch buffer (a tensor per array) carved from one shared-memory block (one fd)."""
+    offsets, total = {}, 0
+    for name in dataset.arrays:
+        offsets[name] = total
+        total += -(-batch_size * dataset._row_nbytes[name] // 64) * 64  # 64-byte aligned
+    storage = torch.UntypedStorage._new_shared(max(total, 1))
+    out = {}
+    for name, off in offsets.items():
+        dt = dataset._torch_dtype[name]
+        out[name] = torch.empty(0, dtype=dt).set_(storage, off // torch.empty(0, dtype=dt).element_size(),
+                                                  (batch_size, *dataset.specs[name].row_shape))
+    return out
+
+
+class _LoaderView(Dataset[dict[str, torch.Tensor]]):
+    """What CacheLoader hands to DataLoader: the dataset, plus the worker side of the slots."""
+
+    def __init__(self, dataset: CacheDataset):
+        self.dataset = dataset
+        self.slots: _Slots | None = None
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return self.dataset[index]
+
+    def __getitems__(self, indices: Sequence[int]) -> Any:
+        info = get_worker_info()
+        slots = self.slots
+        if slots is None or info is None or len(indices) > slots.batch_size:
+            return self.dataset.__getitems__(indices)
+        n = len(indices)
+        slot = slots.take(info.id, timeout=0.25)
+        if slot is None:
+            return _Delivery(info.id, None, n, self.dataset.fetch(indices), copy.copy(self.dataset.stats))
+        buf = slots.buffers[info.id][slot]
+        self.dataset.fetch(indices, {k: v[:n] for k, v in buf.items()})
+        return _Delivery(info.id, slot, n, None, copy.copy(self.dataset.stats))
+
+
 class CacheLoader(DataLoader):
     """A torch ``DataLoader`` over a :class:`CacheDataset` with :class:`~cachekit.sampler.CacheSampler`,
-    :func:`collate`, and exact mid-epoch resume.
+    :func:`collate`, reused shared-memory batch slots, and exact mid-epoch resume.
 
     ``state_dict()`` records the batches delivered so far in the current epoch; a loader built the
     same way (same cache, arguments and world size, in any process) and given ``load_state_dict``
     yields exactly the remaining batches of that epoch, bit for bit. Other keyword arguments go to
-    ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ``persistent_workers``, ...).
+    ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ``persistent_workers``, ...). With workers,
+    the default collate and non-persistent workers, batches travel through ``slots`` reused
+    shared-memory buffers per worker (default ``prefetch_factor + 3``; ``slots=0``: torch's usual
+    transport); see the module docstring. ``loader.dataset`` is a thin view whose ``.dataset`` is
+    yours (also at ``loader.cache_dataset``).
     """
 
     def __init__(
         self, dataset: CacheDataset, batch_size: int, *, seed: int = 0, shuffle: bool = True, window_shards: int = 4,
         num_workers: int = 0, world_size: int | None = None, rank: int | None = None, drop_last: bool = False,
-        drop_last_batch: bool = False, **kwargs: Any,
+        drop_last_batch: bool = False, slots: int | None = None, **kwargs: Any,
     ):
         sampler = CacheSampler(dataset, batch_size, seed=seed, shuffle=shuffle, window_shards=window_shards,
                                num_workers=num_workers, world_size=world_size, rank=rank, drop_last=drop_last,
                                drop_last_batch=drop_last_batch)
+        self._use_slots = (num_workers > 0 and not kwargs.get("persistent_workers") and kwargs.get("collate_fn") in (None, collate)
+                           and slots != 0)
+        self._pin = bool(kwargs.pop("pin_memory", False)) if self._use_slots else False
+        self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
         kwargs.setdefault("collate_fn", collate)
-        super().__init__(dataset, batch_sampler=sampler, num_workers=num_workers, **kwargs)
+        super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
+        self.cache_dataset = dataset
         self._delivered = 0
         self._iter_epoch: int | None = None
+        self._worker_stats: dict[int, ReadStats] = {}
 
     @property
     def cache_sampler(self) -> CacheSampler:
@@ -379,10 +549,44 @@ class CacheLoader(DataLoader):
 
     def __iter__(self) -> Iterator[Any]:  # type: ignore[override]
         s = self.cache_sampler
+        view: _LoaderView = self.dataset  # type: ignore[assignment]
         self._iter_epoch, self._delivered = s.epoch, s.resume_offset
-        for batch in super().__iter__():
-            self._delivered += 1
-            yield batch
+        self._worker_stats = {}
+        slots = view.slots = _Slots(self.cache_dataset, s.batch_size, self.num_workers, self._n_slots) if self._use_slots else None
+        lend = slots is not None and _storage_refs is not None and not self._pin
+        it = super().__iter__()
+        try:
+            while True:
+                if lend:
+                    slots.reclaim()  # type: ignore[union-attr]
+                try:
+                    got = next(it)
+                except StopIteration:
+                    return
+                if isinstance(got, _Delivery):
+                    self._worker_stats[got.worker] = got.stats
+                    if got.slot is None:
+                        got = {k: v.pin_memory() if self._pin else v for k, v in (got.tensors or {}).items()}
+                    elif lend and slots.held(got.worker) < 2:  # type: ignore[union-attr]
+                        # A trainer holds the batch it works on (and the one before, until its loop
+                        # variable moves on); holding more, it keeps batches: copy those out, so
+                        # the worker never waits for a slot.
+                        got = slots.lend(got.worker, got.slot, got.n)  # type: ignore[union-attr]
+                    else:
+                        got = slots.copy_out(got.worker, got.slot, got.n, self._pin)  # type: ignore[union-attr]
+                self._delivered += 1
+                yield got
+                del got  # the trainer's reference is the only one left, so reclaim() can see it go
+        finally:
+            view.slots = None
+
+    def read_stats(self) -> ReadStats:
+        """What the current (or last) iteration's workers decoded and delivered, summed (in-process
+        reads with ``num_workers=0``: the dataset's own counts)."""
+        total = ReadStats() if self._worker_stats else copy.copy(self.cache_dataset.stats)
+        for st in self._worker_stats.values():
+            total = total.add(st)
+        return total
 
     def state_dict(self) -> dict[str, Any]:
         """The position after the batches delivered so far in the current epoch (JSON-serialisable)."""

@@ -20,6 +20,7 @@ __all__ = [
     "FormatVersionError",
     "IncompleteCacheError",
     "ManifestError",
+    "RemoteError",
     "ResumeMismatchError",
     "ShapeError",
     "TeacherError",
@@ -59,6 +60,11 @@ class BackwardCompatibilityError(FormatVersionError):
 
 class IncompleteCacheError(CachekitError, RuntimeError):
     """The cache exists but its build has not finished (or was interrupted)."""
+
+
+class RemoteError(CachekitError, ConnectionError):
+    """A remote cache could not be read: the server refused (401, 403, 4xx) or kept failing (connection
+    errors, 5xx, truncated bodies) through every retry. The message names the object and the attempts."""
 
 
 class ResumeMismatchError(CachekitError, ValueError):

@@ -8,7 +8,8 @@
 Integrity chain, checked lazily and once per object: the manifest matches its own digest and every
 array's zarr.json matches the digest the manifest recorded; a shard's row digests
 (``checksums/rows``) match the manifest's per-shard fingerprints; every row delivered matches its
-row digest. Any mismatch raises :class:`~cachekit.errors.ChecksumError` naming array, shard and row.
+row digest. Any mismatch raises :class:`~cachekit.errors.ChecksumError` naming array, shard and row
+(over HTTP only after the shard was downloaded again, up to the remote store's attempts).
 A reader holds no global state: open one per process or DataLoader worker (it opens lazily and is
 cheap to pickle before first use).
 """
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -270,14 +271,67 @@ class CacheReader:
                 expected=f"{int(expected[i]):016x}", actual=f"{int(actual[i]):016x}",
             )
 
+    # -- remote stores: prefetch hints and refetching damaged shards ------------------------------
+
+    def _object_keys(self, shard: int, names: Iterable[str]) -> list[str]:
+        """Store keys of ``shard``'s objects: its row digests first, then the named arrays."""
+        return [shard_key(CHECKSUM_ARRAY, 1, shard), *(shard_key(n, len(self.specs[n].row_shape), shard) for n in names)]
+
+    def prefetch(self, shards: Iterable[int], names: Iterable[str] | None = None) -> None:
+        """Hint that these shards of the named arrays (default all) will be read whole soon.
+
+        A remote store (:class:`~cachekit.remote.RemoteStore`) starts downloading them in parallel in
+        the background, each checked as it arrives and every row verified when read as always; local
+        and fsspec stores ignore the hint.
+        """
+        fetch = getattr(self._store, "prefetch", None)
+        if fetch is None:
+            return
+        names = self._names(names)
+        keys: list[str] = []
+        for s in shards:
+            self.shard_range(s)
+            keys += self._object_keys(s, names)[0 if self.verify and s not in self._digests else 1:]
+        fetch(keys)
+
+    def _refetching(self, read: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        """``read()``; where the store can fetch again (remote), a shard whose bytes fail a check is
+        dropped everywhere and read again, up to the store's attempts, before the error is raised.
+
+        Errors the store raised after its own retries (they carry ``attempts``) are final at once.
+        """
+        attempts = getattr(self._store, "refetch_attempts", 1)
+        for attempt in range(1, attempts + 1):
+            try:
+                return read()
+            except ChecksumError as e:
+                if e.shard is None or hasattr(e, "attempts"):
+                    raise
+                if attempt == attempts:
+                    if attempts == 1:
+                        raise
+                    err = ChecksumError(f"{e} (the same in all {attempts} downloads from {self.location})")
+                    err.array, err.shard, err.row, err.expected, err.actual = e.array, e.shard, e.row, e.expected, e.actual
+                    raise err from e
+                for name in [*self.specs, CHECKSUM_ARRAY]:
+                    self._indices.pop((name, e.shard), None)
+                self._digests.pop(e.shard, None)
+                self._store.refetch(self._object_keys(e.shard, self.specs), attempt)  # type: ignore[attr-defined]
+        raise AssertionError("unreachable")
+
     # -- public reads -----------------------------------------------------------------------------
 
     def read_shard(self, shard: int, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
         """Every row of ``shard`` for the named arrays (default: all)."""
+        return self._refetching(lambda: self._read_shard(shard, names, torch))
+
+    def _read_shard(self, shard: int, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:
         start, stop = self.shard_range(shard)
+        names = self._names(names)
+        self.prefetch([shard], names)  # remote: every array of the shard at once
         out: dict[str, Any] = {}
         local = np.arange(stop - start)
-        for name in self._names(names):
+        for name in names:
             data = self._read_array_chunks(name, shard, None)[: stop - start]
             self._verify_rows(name, shard, local, data)
             out[name] = data
@@ -291,6 +345,9 @@ class CacheReader:
 
     def read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
         """Rows at ``indices`` (any order, repeats allowed), each chunk read and decoded once."""
+        return self._refetching(lambda: self._read_indices(indices, names, torch))
+
+    def _read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < 0 or idx.max() >= self.rows):
             raise IndexError(f"row index outside 0..{self.rows - 1}")

@@ -21,18 +21,23 @@ The policy, step by step (``N`` rows, ``W`` ranks, ``nw`` DataLoader workers, ba
 4. **Batches go to workers round-robin** (DataLoader's own dispatch: batch ``i`` to worker
    ``i % nw``). The rank's block is cut into ``nw`` contiguous *streams*, stream ``j`` holding
    exactly the rows of the batches worker ``j`` will fetch, so a worker reads only its own shards.
-5. **Within a stream, rows are shuffled in windows** of ``window_shards`` consecutive shards (random
-   keys from ``(seed, epoch, rank, stream)``); the stream is cut into batches of ``B`` rows in that
-   order, and each batch's indices are sorted (a batch is a set; sorted rows copy in runs).
+5. **Within a stream, rows are shuffled in a sliding window** of ``window_shards`` (``k``) shards
+   (random keys from ``(seed, epoch, rank, stream)``): each shard's rows are spread uniformly over
+   about ``k`` shards' worth of the stream, staggered so that ``k`` shards are open at any point and
+   one opens as another closes (:func:`_sliding_window_order`). The stream is cut into batches of
+   ``B`` rows in that order; each batch's indices are sorted (a batch is a set; sorted rows copy in
+   runs).
 6. The rank's batch ``i`` is batch ``i // nw`` of stream ``i % nw``. Every rank gets the same number
    of batches, ``ceil(rows_per_rank / B)`` (``floor`` with ``drop_last_batch=True``).
 
 The union over ranks and workers is every row exactly once per epoch (plus the padding repeats).
-Each batch carries a hint (:class:`PlannedBatch`): which shards its stream reads again later. The
-dataset then reads such a shard whole, once, and keeps it decoded until its last batch; a shard
-used by one batch only, or too sparsely, is read chunk by chunk. A worker therefore holds at most
-about one window (two while a batch straddles windows) of decoded rows, and each chunk is decoded
-about once per epoch. The hints only steer caching: the rows of a batch never depend on them.
+Each batch carries hints (:class:`PlannedBatch`): which shards its stream uses again later, and, at
+a shard's first batch, every position the stream will take from it. The dataset reads such a shard
+once (whole, or only those rows' chunks where a stream or rank boundary gives it part of the shard)
+and keeps it until its last batch; a shard used by one batch is read for that batch alone. A worker
+therefore holds about ``k + 1`` shards of the selected arrays, reads one new shard every
+``shard_rows`` rows or so (no burst at a window boundary), and decodes each chunk about once per
+epoch. The hints only steer caching: the rows of a batch never depend on them.
 """
 
 from __future__ import annotations
@@ -114,8 +119,6 @@ class SamplingLayout:
     """Shard of each dataset position (int64, one per position)."""
     shard_sizes: np.ndarray
     """Rows of each shard of the cache (not only those the dataset selects)."""
-    chunk_rows: int
-    """Rows a chunk-by-chunk read decodes per touched chunk (the selection's largest sub-shard chunk)."""
     fingerprint: str
     """The cache fingerprint: a sampler state is only valid for the cache it was made on."""
     selection: str
@@ -129,18 +132,21 @@ class _HasLayout(Protocol):
 class PlannedBatch(list):  # noqa: FURB189  (a list, so DataLoader and default fetchers treat it as indices)
     """The dataset positions of one batch, plus caching hints for the dataset.
 
-    ``stream`` is the worker stream it belongs to; ``hold`` the shards that stream reads again after
-    this batch (read them whole and keep them). Plain lists of indices work too: they just get no
-    caching.
+    ``stream`` is the worker stream it belongs to; ``hold`` the shards that stream uses again after
+    this batch (keep what was read of them); ``need`` maps each held shard whose first batch this is
+    to every position the stream will take from it, so that one read covers them all (the whole
+    shard, or just those rows' chunks where the stream has only part of it). Plain lists of indices
+    work too: they just get no caching.
     """
 
-    def __init__(self, positions: Sequence[int], stream: int, hold: frozenset[int]):
+    def __init__(self, positions: Sequence[int], stream: int, hold: frozenset[int], need: dict[int, list[int]] | None = None):
         super().__init__(positions)
         self.stream = stream
         self.hold = hold
+        self.need = need or {}
 
     def __reduce__(self) -> tuple[Any, ...]:
-        return (PlannedBatch, (list(self), self.stream, self.hold))
+        return (PlannedBatch, (list(self), self.stream, self.hold, self.need))
 
 
 @dataclass
@@ -152,15 +158,18 @@ class EpochPlan:
     streams: list[int] = field(default_factory=list)
     """The worker stream of each batch (``i % nw``)."""
     holds: list[frozenset[int]] = field(default_factory=list)
-    """Per batch: shards its stream keeps decoded after it (see :class:`PlannedBatch`)."""
+    """Per batch: shards its stream keeps after it (see :class:`PlannedBatch`)."""
+    needs: list[dict[int, np.ndarray]] = field(default_factory=list)
+    """Per batch: positions its stream will take from each held shard first used here."""
     padded: int = 0
-    """Rows repeated (pad) over the whole epoch, all ranks together."""
+    """Rows delivered twice this epoch (padding to a multiple of the world size), all ranks together."""
     dropped: int = 0
-    """Rows left out of this rank's epoch (``drop_last`` / ``drop_last_batch``)."""
+    """Rows no rank delivers this epoch (``drop_last``, ``drop_last_batch``), all ranks together."""
 
     def batch(self, i: int) -> PlannedBatch:
         """Batch ``i`` with its hints."""
-        return PlannedBatch(self.batches[i].tolist(), self.streams[i], self.holds[i])
+        return PlannedBatch(self.batches[i].tolist(), self.streams[i], self.holds[i],
+                            {s: p.tolist() for s, p in self.needs[i].items()})
 
 
 def rows_per_rank(n: int, world_size: int, drop_last: bool) -> int:
@@ -184,7 +193,9 @@ def plan_epoch(
     n = shard_of.size
     ns = rows_per_rank(n, world_size, drop_last)
     if ns == 0:
-        raise ConfigError(f"{n} rows cannot be split over {world_size} ranks with drop_last=True")
+        if n:
+            raise ConfigError(f"{n} rows cannot be split over {world_size} ranks with drop_last=True")
+        return EpochPlan()
     # 1. shard order; positions of each shard in position order (stable sort by shard)
     present = np.unique(shard_of)
     shard_rank = np.empty(int(layout.shard_sizes.size), dtype=np.int64)
@@ -198,7 +209,7 @@ def plan_epoch(
     # 3. this rank's contiguous block
     block = seq[rank * ns:(rank + 1) * ns]
     nb = batches_per_rank(n, world_size, batch_size, drop_last, drop_last_batch)
-    dropped = (n - total if total < n else 0) // world_size + (ns - min(ns, nb * batch_size))
+    dropped = max(0, n - total) + world_size * (ns - min(ns, nb * batch_size))
     block = block[: min(ns, nb * batch_size)]
     sizes = np.full(nb, batch_size, dtype=np.int64)
     if nb:
@@ -208,49 +219,68 @@ def plan_epoch(
     stream_rows = [int(sizes[j::nw].sum()) for j in range(nw)]
     bounds = np.concatenate([[0], np.cumsum(stream_rows)])
     plan = EpochPlan(batches=[np.empty(0, np.int64)] * nb, streams=[i % nw for i in range(nb)], holds=[frozenset()] * nb,
-                     padded=padded, dropped=dropped)
+                     needs=[{} for _ in range(nb)], padded=padded, dropped=dropped)
     for j in range(nw):
         rows = block[bounds[j]:bounds[j + 1]]
         ids = list(range(j, nb, nw))
         if not ids:
             continue
-        # 5. shuffle within windows of window_shards consecutive shard runs
-        sh = shard_of[rows]
+        # 5. shuffle within a sliding window of window_shards shard runs
         if shuffle and rows.size:
-            run_id = np.concatenate([[0], np.cumsum(sh[1:] != sh[:-1])])
-            window = run_id // max(1, window_shards)
-            keys = random_keys(rows.size, seed, epoch, TAG_WINDOWS, rank, j)
-            rows = rows[np.lexsort((keys, window))]
-            sh = shard_of[rows]
+            rows = rows[_sliding_window_order(shard_of[rows], window_shards, random_keys(rows.size, seed, epoch, TAG_WINDOWS, rank, j))]
         cuts = np.cumsum(sizes[ids])[:-1]
         parts = np.split(rows, cuts)
         for i, part in zip(ids, parts, strict=True):
             plan.batches[i] = np.sort(part)
-        _hold_hints(plan, ids, [shard_of[p] for p in parts], layout)
+        _hold_hints(plan, ids, parts, shard_of)
     return plan
 
 
-def _hold_hints(plan: EpochPlan, ids: list[int], shards: list[np.ndarray], layout: SamplingLayout) -> None:
-    """Mark, per batch of one stream, the shards worth keeping decoded after it.
+def _sliding_window_order(shards: np.ndarray, k: int, keys: np.ndarray) -> np.ndarray:
+    """The order of a stream's rows: each run ``j`` of one shard (of ``J``) is spread uniformly over
+    the interval ``[a_j, b_j)`` of a virtual time axis, ``a_j = 0 if j < k else j``, ``b_j = min(j + k, J)``,
+    and rows are sorted by their time.
 
-    A shard is read whole and kept iff the stream uses it in more than one batch and reading its
-    chunks batch by batch would decode at least a whole shard anyway (uses x chunk_rows >= rows).
+    At any point exactly ``k`` runs are open (fewer only when ``J < k``, where it is a uniform
+    shuffle of the stream), a new run opens as an old one closes, so a worker reads one shard at a
+    time, every ``shard_rows`` rows or so, instead of a whole window at once; rows of a run land
+    across about ``k`` shards' worth of the stream.
+    """
+    run = np.concatenate([[0], np.cumsum(shards[1:] != shards[:-1])])
+    J = int(run[-1]) + 1
+    a = np.where(run < k, 0, run).astype(np.float64)
+    b = np.minimum(run + k, J).astype(np.float64)
+    u = (keys >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))  # uniform in [0, 1), exact
+    return np.argsort(a + (b - a) * u, kind="stable")
+
+
+def _hold_hints(plan: EpochPlan, ids: list[int], parts: list[np.ndarray], shard_of: np.ndarray) -> None:
+    """Mark, per batch of one stream, the shards to keep after it, and what to read of them first.
+
+    A shard the stream uses in more than one batch is read once, at its first batch: every
+    position the stream takes from it (``need``), which the dataset reads as the whole shard or, for
+    the part of a shard at a stream's edge, as just the chunks of those rows; it is kept until its
+    last batch. A shard used by one batch is read for that batch alone.
     """
     first: dict[int, int] = {}
     last: dict[int, int] = {}
-    used: dict[int, int] = {}
-    for t, sh in enumerate(shards):
-        u, c = np.unique(sh, return_counts=True)
-        for s, k in zip(u.tolist(), c.tolist(), strict=True):
+    for t, part in enumerate(parts):
+        for s in np.unique(shard_of[part]).tolist():
             first.setdefault(s, t)
             last[s] = t
-            used[s] = used.get(s, 0) + k
+    rows = np.unique(np.concatenate(parts)) if parts else np.empty(0, np.int64)
+    sh = shard_of[rows]
+    order = np.argsort(sh, kind="stable")
+    rows, sh = rows[order], sh[order]
+    cuts = np.flatnonzero(np.diff(sh)) + 1
+    of_shard = dict(zip(sh[np.concatenate([[0], cuts])].tolist(), np.split(rows, cuts), strict=True)) if rows.size else {}
     holds: list[set[int]] = [set() for _ in ids]
     for s, t0 in first.items():
         t1 = last[s]
-        if t1 > t0 and used[s] * layout.chunk_rows >= int(layout.shard_sizes[s]):
+        if t1 > t0:
             for t in range(t0, t1):
                 holds[t].add(s)
+            plan.needs[ids[t0]][s] = of_shard[s]
     for i, h in zip(ids, holds, strict=True):
         plan.holds[i] = frozenset(h)
 
@@ -293,7 +323,7 @@ class CacheSampler(Sampler[list[int]]):
         self.epoch = 0
         self._start = 0  # batches of self.epoch to skip on the next iteration (set by load_state_dict)
         self._plan: tuple[int, EpochPlan] | None = None
-        if rows_per_rank(self.rows, world_size, self.drop_last) == 0:
+        if self.rows and rows_per_rank(self.rows, world_size, self.drop_last) == 0:
             raise ConfigError(f"{self.rows} rows cannot be split over {world_size} ranks with drop_last=True")
 
     @property

@@ -7,7 +7,9 @@ content arrays, ``checksums/rows`` holds the per-row xxh3-64 digests (rows x arr
 ``_journal/shard-NNNNNN.json`` one commit record per written shard while a build runs.
 
 Locations are local paths (zarr's ``LocalStore``, atomic writes) or fsspec URLs (``s3://``,
-``gs://``, ``http://``, ``file://``; zarr's ``FsspecStore``).
+``gs://``, ``file://``; zarr's ``FsspecStore``). ``http(s)://`` locations opened for reading get
+cachekit's :class:`~cachekit.remote.RemoteStore` (whole-shard prefetch, retries, disk cache), which
+:class:`ObjectStore` calls without zarr's event loop in between.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from zarr.storage import FsspecStore, LocalStore
 
 from . import dtypes as _dtypes  # noqa: F401  (registers bfloat16 with zarr)
 from .errors import CacheNotFoundError
+from .remote import RemoteStore
 from .schemas import ArraySpec, CodecSpec
 
 __all__ = [
@@ -56,10 +59,13 @@ def is_url(location: str | os.PathLike[str]) -> bool:
 
 
 def open_store(location: str | os.PathLike[str], *, read_only: bool, storage_options: dict[str, Any] | None = None) -> Store:
-    """A zarr store for ``location``: ``LocalStore`` for paths, ``FsspecStore`` for URLs."""
+    """A zarr store for ``location``: ``LocalStore`` for paths, ``RemoteStore`` for reading ``http(s)://``,
+    ``FsspecStore`` for other URLs."""
     loc = str(location)
     if not is_url(loc):
         return LocalStore(Path(loc), read_only=read_only)
+    if read_only and loc.startswith(("http://", "https://")):
+        return RemoteStore(loc, storage_options)
     if loc.startswith("file://") and not read_only:
         # Writes to local disk always go through LocalStore: temporary file + rename, so an object
         # is never half-written. Reads of file:// URLs use fsspec like any other URL.
@@ -106,18 +112,24 @@ def create_content_array(store: Store, spec: ArraySpec, rows: int, shard_rows: i
 class ObjectStore:
     """Byte-level access to the objects of one store (the fast read path and the journal).
 
-    Thin synchronous wrappers over zarr's async store API, so every backend behaves the same.
+    Thin synchronous wrappers over zarr's async store API, so every backend behaves the same; a
+    :class:`~cachekit.remote.RemoteStore` is called directly (blocking HTTP in the calling thread).
     """
 
     store: Store
 
     def get(self, key: str) -> bytes | None:
         """The whole object, or None when absent."""
+        if isinstance(self.store, RemoteStore):
+            got = self.store.read(key)
+            return None if got is None else got.tobytes()
         buf = sync(self.store.get(key, _PROTO))
         return None if buf is None else buf.to_bytes()
 
     def get_array(self, key: str) -> np.ndarray | None:
         """The whole object as a uint8 numpy array (no copy where the backend allows)."""
+        if isinstance(self.store, RemoteStore):
+            return self.store.read(key)
         buf = sync(self.store.get(key, _PROTO))
         return None if buf is None else buf.as_numpy_array()
 
@@ -125,7 +137,8 @@ class ObjectStore:
         """The whole object as a uint8 array, memory-mapped (copy-on-write) on local disk.
 
         Mapping a page-cached shard costs no copy: uncompressed chunks are then views of the page
-        cache. Other backends read the object into memory (:meth:`get_array`).
+        cache. Other backends read the object into memory (:meth:`get_array`); a RemoteStore maps it
+        from its disk cache when it has one.
         """
         if not isinstance(self.store, LocalStore):
             return self.get_array(key)
@@ -139,11 +152,17 @@ class ObjectStore:
 
     def get_range(self, key: str, start: int, stop: int) -> bytes | None:
         """Bytes ``[start, stop)`` of an object."""
+        if isinstance(self.store, RemoteStore):
+            got = self.store.read(key, RangeByteRequest(start, stop))
+            return None if got is None else got.tobytes()
         buf = sync(self.store.get(key, _PROTO, byte_range=RangeByteRequest(start, stop)))
         return None if buf is None else buf.to_bytes()
 
     def get_suffix(self, key: str, n: int) -> bytes | None:
         """The last ``n`` bytes of an object."""
+        if isinstance(self.store, RemoteStore):
+            got = self.store.read(key, SuffixByteRequest(n))
+            return None if got is None else got.tobytes()
         buf = sync(self.store.get(key, _PROTO, byte_range=SuffixByteRequest(n)))
         return None if buf is None else buf.to_bytes()
 
@@ -161,6 +180,8 @@ class ObjectStore:
 
     def exists(self, key: str) -> bool:
         """True when the object exists."""
+        if isinstance(self.store, RemoteStore):
+            return self.store.head(key) is not None
         return bool(sync(self.store.exists(key)))
 
     def list_prefix(self, prefix: str) -> list[str]:
