@@ -68,7 +68,8 @@ class RemoteError(CachekitError, ConnectionError):
 
 
 class ResumeMismatchError(CachekitError, ValueError):
-    """``--resume`` was asked for an existing cache that was built with other settings."""
+    """A resume whose saved state does not match: ``build --resume`` on a cache built with other
+    settings, or a sampler/loader state from another cache, seed, world size or batch plan."""
 
 
 class UnknownArrayError(CachekitError, KeyError):

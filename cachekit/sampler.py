@@ -38,6 +38,13 @@ and keeps it until its last batch; a shard used by one batch is read for that ba
 therefore holds about ``k + 1`` shards of the selected arrays, reads one new shard every
 ``shard_rows`` rows or so (no burst at a window boundary), and decodes each chunk about once per
 epoch. The hints only steer caching: the rows of a batch never depend on them.
+
+Resume: ``state_dict(batches_consumed=k)`` records the cache fingerprint, the row selection and
+every setting above, plus (epoch, k); ``load_state_dict`` on a sampler built the same way makes its
+next iteration yield batches ``k..`` of that epoch exactly, in any process. A state from another
+cache, a cache changed since, another world size, worker count, seed, batch size or window raises
+:class:`~cachekit.errors.ResumeMismatchError` naming every difference. All ranks consume the same
+number of batches, so one rank's state restores every rank.
 """
 
 from __future__ import annotations
@@ -59,6 +66,7 @@ __all__ = [
     "EpochPlan",
     "PlannedBatch",
     "SamplingLayout",
+    "permutation",
     "plan_epoch",
     "random_keys",
     "shuffle_quality",

@@ -101,7 +101,8 @@ def parse_index(index_bytes: bytes | memoryview | np.ndarray, layout: ShardLayou
     actual = google_crc32c.value(body.tobytes())
     if actual != crc:
         raise ChecksumError("shard index fails its crc32c", array=array, shard=shard, expected=f"{crc:08x}", actual=f"{actual:08x}")
-    return np.frombuffer(body, dtype="<u8").reshape(layout.chunks_per_shard, 2)
+    # a copy: a view would keep the whole shard object (a mapping or a download) alive while cached
+    return np.frombuffer(body, dtype="<u8").reshape(layout.chunks_per_shard, 2).copy()
 
 
 def decode_chunk(raw: memoryview | bytes | np.ndarray, layout: ShardLayout, *, array: str, shard: int,
