@@ -209,6 +209,8 @@ def read_root_attributes(objects: ObjectStore, location: str) -> dict[str, Any]:
     """The root group's attributes; CacheNotFoundError when there is no Zarr v3 group."""
     try:
         meta = objects.get("zarr.json")
+    except CacheNotFoundError:  # a server saying which cache it does not have says it best
+        raise
     except (FileNotFoundError, NotADirectoryError):
         meta = None
     if meta is None:

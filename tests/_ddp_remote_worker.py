@@ -1,0 +1,50 @@
+"""One rank of the torchrun job behind tests/test_remote.py: CacheLoader over HTTP (gloo, CPU, 2 workers).
+
+    python -m torch.distributed.run --nproc-per-node 2 --master-port PORT tests/_ddp_remote_worker.py OUT_JSON URL
+
+Epochs 0 and 1 of the cache served at URL through ``CacheLoader(CacheDataset(URL), 8, seed=11,
+num_workers=2)`` (rank and world size from torch.distributed); every batch's rows and the xxh3-128
+of its bytes are gathered on rank 0 and written to OUT_JSON, with each rank's remote-store counters.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import torch
+import torch.distributed as dist
+import xxhash
+
+from cachekit.dataset import CacheDataset, CacheLoader
+
+SEED, BATCH, WORKERS = 11, 8, 2
+
+
+def batch_record(batch: dict[str, torch.Tensor]) -> tuple[list[int], str]:
+    h = xxhash.xxh3_128()
+    for k in sorted(batch):
+        t = batch[k]
+        h.update((t.view(torch.uint16) if t.dtype == torch.bfloat16 else t).contiguous().numpy().tobytes())
+    return (batch["index/row"] - 1).tolist(), h.hexdigest()
+
+
+def main() -> None:
+    out, url = sys.argv[1], sys.argv[2]
+    dist.init_process_group("gloo")
+    loader = CacheLoader(CacheDataset(url, storage_options={"retries": 8}), BATCH, seed=SEED, num_workers=WORKERS)
+    result: dict[str, object] = {"world_size": dist.get_world_size()}
+    for epoch in (0, 1):
+        loader.set_epoch(epoch)
+        mine = [batch_record(b) for b in loader]
+        everyone: list[object] = [None] * dist.get_world_size()
+        dist.all_gather_object(everyone, mine)
+        result[str(epoch)] = everyone
+    if dist.get_rank() == 0:
+        with open(out, "w") as f:
+            json.dump(result, f)
+    dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
