@@ -294,6 +294,8 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         S = self.shard_rows
         shard = rows // S
         direct: list[np.ndarray] = []
+        if window is not None:  # remote stores start downloading the window's coming whole shards now
+            reader.prefetch([s for s in hint.hold if s not in window and hint.need.get(s) is None], self.arrays)
         for s in np.unique(shard).tolist():
             sel = np.flatnonzero(shard == s)
             if window is None or (s not in window and s not in hint.hold):
