@@ -312,7 +312,6 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
             self.stats.peak_window_bytes = max(self.stats.peak_window_bytes, held)
             for s in [s for s in window if s not in hint.hold]:
                 del window[s]
-                self._release(s)
             self.stats.window_bytes = sum(self._window_nbytes(w) for w in self._windows.values())
         if direct:
             sel = np.concatenate(direct)
@@ -321,8 +320,6 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
                 views[name][sel] = _bits(got[name])
             self.stats.chunk_reads += 1
             self.stats.bytes_decoded += self._decoded_chunks(rows[sel])
-            for s in np.unique(shard[sel]).tolist():
-                self._release(s)
         self.stats.rows_delivered += n
         self.stats.bytes_delivered += n * self.row_nbytes
         return out
@@ -338,16 +335,6 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         self.stats.chunk_reads += 1
         self.stats.bytes_decoded += self._decoded_chunks(rows)
         return rows, self.reader.read_indices(rows, self.arrays)
-
-    def _release(self, shard: int) -> None:
-        """Let go of everything this process holds of ``shard``.
-
-        Workaround: CacheReader keeps each shard's parsed index, and that index is a view into the
-        whole shard object it was read with (the page-cache mapping locally, the downloaded bytes for
-        fsspec stores), so without this a worker would end an epoch holding every shard it read.
-        """
-        for name in self.arrays:
-            self.reader._indices.pop((name, shard), None)
 
     def _window_nbytes(self, window: dict[int, tuple[np.ndarray | None, dict[str, np.ndarray]]]) -> int:
         return sum(a.nbytes for _, arrays in window.values() for a in arrays.values())
