@@ -162,8 +162,9 @@ class PrismaticConfig(_Config):
         return sum(t.embed_dim for t in self.vision)
 
     def sequence_length(self) -> int:
-        """Length of the LLM input sequence (padded); families override."""
-        raise NotImplementedError
+        """Length of the LLM input sequence (padded). Each family defines its layout (OftConfig,
+        CogactConfig); a config of no family has none."""
+        raise TeacherError(f"{type(self).__name__} has no sequence layout: use OftConfig or CogactConfig")
 
     @model_validator(mode="after")
     def _consistent(self) -> PrismaticConfig:
