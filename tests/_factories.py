@@ -8,8 +8,12 @@ from its numpy dtype (``ml_dtypes.bfloat16`` -> ``"bfloat16"``).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import contextlib
+import threading
+import time
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 import ml_dtypes
 import numpy as np
@@ -202,3 +206,25 @@ def random_arrays(rng: np.random.Generator, rows: int) -> dict[str, np.ndarray]:
         "targets/actions": rng.standard_normal((rows, 4, 7)).astype(np.float32),
         "index/frame": rng.integers(0, 2**40, size=rows, dtype=np.int64),
     }
+
+
+@contextlib.contextmanager
+def live_server(config: Any) -> Iterator[str]:
+    """``create_app(config)`` under a real uvicorn on a free loopback port; yields the base URL."""
+    import uvicorn
+
+    from cachekit.server import create_app
+
+    server = uvicorn.Server(uvicorn.Config(create_app(config), host="127.0.0.1", port=0, log_level="warning", http="h11", lifespan="on"))
+    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=20)

@@ -41,7 +41,7 @@ from cachekit.remote import DiskCache, RemoteOptions, RemoteStore, _Buffers, _ra
 from cachekit.server import ServerConfig, create_app
 from cachekit.store import open_store, shard_key
 
-from ._factories import BF16, CODECS, create_writer, random_arrays, shard_data, source_digest, write_cache
+from ._factories import BF16, CODECS, create_writer, live_server, random_arrays, shard_data, source_digest, write_cache
 
 REPO = Path(__file__).resolve().parents[1]
 SHARD = 16
@@ -78,26 +78,6 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, dict
         a, b = w.shard_range(0)
         w.write_shard(0, shard_data(data["b.zarr"], a, b), source_digest=source_digest(0))
     return root, data
-
-
-@contextlib.contextmanager
-def live_server(config: ServerConfig) -> Iterator[str]:
-    """``create_app(config)`` under a real uvicorn on a free loopback port (as in test_server.py)."""
-    import uvicorn
-
-    server = uvicorn.Server(uvicorn.Config(create_app(config), host="127.0.0.1", port=0, log_level="warning", http="h11"))
-    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=20)
 
 
 @pytest.fixture(scope="module")

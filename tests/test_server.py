@@ -37,7 +37,7 @@ from cachekit.server import ServerConfig, create_app
 from cachekit.server.metrics import Metrics
 from cachekit.server.ranges import ByteRange, Unsatisfiable, parse_range, satisfiable_ranges
 
-from ._factories import BF16, as_bytes, create_writer, random_arrays, shard_data, source_digest, write_cache
+from ._factories import BF16, as_bytes, create_writer, live_server, random_arrays, shard_data, source_digest, write_cache
 from .conftest import REPO, run_cli
 
 TOKEN = "s3cr3t-Token_value"
@@ -92,28 +92,6 @@ def build_root(base: Path) -> Path:
 def served_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The module's server root (see :func:`build_root`)."""
     return build_root(tmp_path_factory.mktemp("serve"))
-
-
-@contextlib.contextmanager
-def live_server(config: ServerConfig) -> Iterator[str]:
-    """``create_app(config)`` under a real uvicorn on a free loopback port; yields the base URL."""
-    import uvicorn
-
-    app = create_app(config)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", http="h11", lifespan="on"))
-    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start")
-        time.sleep(0.02)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=20)
 
 
 @pytest.fixture(scope="module")
