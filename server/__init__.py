@@ -4,7 +4,7 @@
 :class:`ServerConfig`, :func:`serve` runs it under uvicorn. See docs/server.md.
 """
 
-from .app import create_app, serve
+from .app import create_app, serve, uvicorn_options
 from .config import ServerConfig
 
-__all__ = ["ServerConfig", "create_app", "serve"]
+__all__ = ["ServerConfig", "create_app", "serve", "uvicorn_options"]

@@ -47,7 +47,7 @@ from .ranges import (
     satisfiable_ranges,
 )
 
-__all__ = ["app_from_env", "create_app", "serve"]
+__all__ = ["app_from_env", "create_app", "serve", "uvicorn_options"]
 
 log = logging.getLogger("cachekit.server")
 PREFIX = f"/{API_VERSION}/caches"
@@ -385,14 +385,25 @@ def _log_config(level: str) -> dict[str, Any]:
     return cfg
 
 
+def uvicorn_options(config: ServerConfig) -> dict[str, Any]:
+    """The keyword arguments of ``uvicorn.run`` / ``uvicorn.Config`` the server runs under.
+
+    HTTP/1.1 through httptools on asyncio's own event loop: both hand a response body's
+    ``memoryview`` to the socket without reading it in user space, which the zero-copy object
+    response relies on (``cachekit.server.objects``); h11 would copy every body, and uvloop's
+    transport is not needed for speed here.
+    """
+    return dict(host=config.host, port=config.port, log_level=config.log_level, access_log=config.access_log,
+                http="httptools", loop="asyncio", lifespan="on", server_header=False, proxy_headers=False,
+                log_config=_log_config(config.log_level))
+
+
 def serve(config: ServerConfig) -> None:
-    """Run the server in the foreground until interrupted (uvicorn, HTTP/1.1 over h11)."""
+    """Run the server in the foreground until interrupted (uvicorn, see :func:`uvicorn_options`)."""
     import uvicorn
 
     config.validate()
-    common: dict[str, Any] = dict(host=config.host, port=config.port, log_level=config.log_level, access_log=config.access_log,
-                                  http="h11", lifespan="on", server_header=False, proxy_headers=False,
-                                  log_config=_log_config(config.log_level))
+    common = uvicorn_options(config)
     if config.workers == 1:
         uvicorn.run(create_app(config), **common)
         return

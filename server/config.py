@@ -38,9 +38,9 @@ class ServerConfig:
     workers: int = 1
     """Server processes sharing the port (uvicorn's supervisor)."""
     chunk_bytes: int = 8 * MiB
-    """Bytes read per ``pread`` and handed to the socket at once. Small chunks cost a thread hop and
-    an event-loop round trip each (1 MiB: ~1 GB/s over loopback); 8 MiB keeps one stream near the
-    loopback limit while bounding memory at ~2 chunks per open response (docs/server.md)."""
+    """Bytes of an object mapped (or, under 1 MiB, read) and handed to the socket at once. Small
+    chunks cost a thread hop and an event-loop round trip each (1 MiB: ~1 GB/s over loopback); 8 MiB
+    keeps one stream near the loopback limit with ~2 chunks mapped per open response (docs/server.md)."""
     rescan_seconds: float = 2.0
     """A listing (or a lookup of an unknown name) older than this rescans the root."""
     digest_cache_entries: int = 65536

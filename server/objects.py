@@ -2,11 +2,16 @@
 
 Why a custom response instead of Starlette's ``FileResponse``: ``FileResponse`` reads 64 KiB at a
 time through anyio's thread pool, one thread hop and one event-loop round trip per 64 KiB, which
-caps it at a few hundred MB/s. :class:`ObjectResponse` reads ``chunk_bytes`` (8 MiB by default)
-per ``os.pread`` in the server's I/O threads and hands each block to the ASGI server as one
-``bytes`` object (uvicorn + h11 pass it to the socket without copying it again). The next block is
-read while the transport is still writing the previous one, so disk and socket overlap, and at
-most ~2 blocks per response are in memory.
+caps it at a few hundred MB/s. :class:`ObjectResponse` maps ``chunk_bytes`` (8 MiB by default) of
+the file at a time on the server's I/O threads (``mmap`` with ``MAP_POPULATE``: the page tables are
+filled there, not in the event loop) and hands uvicorn a ``memoryview`` of the mapping. Under
+uvicorn's httptools protocol the view goes to asyncio's transport untouched and the kernel copies
+the page cache straight into the socket: one copy per byte, as with nginx's ``sendfile``, where
+``pread`` into a ``bytes`` object made two (and h11 would make a third: it joins each body into new
+``bytes``; :func:`cachekit.server.app.uvicorn_options` therefore selects httptools). The next block
+is mapped while the transport still sends the previous one, and at most ~2 blocks per response are
+mapped. Small blocks (multipart parts, Zarr's chunk-sized ranges under 1 MiB) and TLS connections
+use ``pread`` (see :func:`map_block` for why TLS must).
 
 ETag
     ``"<cache fingerprint>-<xxh3_64(manifest_digest, key, size)>"``, strong. A complete cache never
@@ -27,6 +32,7 @@ Integrity digest
 from __future__ import annotations
 
 import asyncio
+import mmap
 import os
 import secrets
 from collections import OrderedDict
@@ -131,6 +137,28 @@ def _pread_exact(fd: int, n: int, offset: int) -> bytes:
     return data
 
 
+_GRAIN = mmap.ALLOCATIONGRANULARITY
+_MAP_FLAGS = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+#: Blocks smaller than this are read with ``pread`` (a copy costs less than a mapping).
+MAP_MIN_BYTES = 1 << 20
+
+
+def map_block(fd: int, n: int, offset: int) -> memoryview:
+    """``n`` bytes of ``fd`` at ``offset`` as a read-only view of the page cache (no copy).
+
+    The mapping is released when the last view of it is dropped, i.e. once the transport has sent
+    it. Only the kernel may read the view: if the file is truncated meanwhile, the kernel's copy
+    into the socket fails with ``EFAULT`` (the connection breaks, the client sees a short body),
+    whereas a read in user space would kill the process with ``SIGBUS``.
+    """
+    base = offset - offset % _GRAIN
+    try:
+        mm = mmap.mmap(fd, n + offset - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
+    except ValueError:  # mmap checks the length against the file's size now
+        raise OSError(f"short object: {n} bytes at offset {offset} are not there (object changed while served)") from None
+    return memoryview(mm)[offset - base:]
+
+
 class ObjectResponse(Response):
     """Streams byte ranges of an open object; closes it when done, whatever happens.
 
@@ -174,6 +202,9 @@ class ObjectResponse(Response):
                 return
             watcher = asyncio.ensure_future(_wait_disconnect(receive))
             loop = asyncio.get_running_loop()
+            # TLS encrypts in user space, where a read of a mapping of a file truncated meanwhile
+            # is SIGBUS: copy blocks there instead.
+            zero_copy = scope.get("scheme") != "https"
             for prefix, rng in self.parts:
                 if prefix:
                     await send({"type": "http.response.body", "body": prefix, "more_body": True})
@@ -182,7 +213,8 @@ class ObjectResponse(Response):
                     if watcher.done():
                         return  # the client went away: stop reading the disk for nobody
                     n = min(self.chunk_bytes, rng.stop - off)
-                    data = await loop.run_in_executor(self.executor, _pread_exact, self.obj.fd, n, off)
+                    read = map_block if zero_copy and n >= MAP_MIN_BYTES else _pread_exact
+                    data = await loop.run_in_executor(self.executor, read, self.obj.fd, n, off)
                     off += n
                     await send({"type": "http.response.body", "body": data, "more_body": True})
                     del data

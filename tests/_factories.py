@@ -213,9 +213,10 @@ def live_server(config: Any) -> Iterator[str]:
     """``create_app(config)`` under a real uvicorn on a free loopback port; yields the base URL."""
     import uvicorn
 
-    from cachekit.server import create_app
+    from cachekit.server import create_app, uvicorn_options
 
-    server = uvicorn.Server(uvicorn.Config(create_app(config), host="127.0.0.1", port=0, log_level="warning", http="h11", lifespan="on"))
+    options = {**uvicorn_options(config), "host": "127.0.0.1", "port": 0, "log_level": "warning"}
+    server = uvicorn.Server(uvicorn.Config(create_app(config), **options))
     thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
     thread.start()
     deadline = time.monotonic() + 60

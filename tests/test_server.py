@@ -239,6 +239,73 @@ def test_object_larger_than_a_read_block(client: httpx.Client, tmp_path: Path) -
         assert part.status_code == 206 and part.content == want[100000:2000000]
 
 
+def _big_cache(root: Path, seed: int) -> tuple[str, Path]:
+    """One cache with 29 MB hidden-state objects; returns an object's key and path."""
+    rng = np.random.default_rng(seed)
+    write_cache(root / "big.zarr", {"teacher/hidden": rng.standard_normal((64, 56, 4096)).astype(np.float32).astype(BF16)},
+                shard_rows=64, chunk_rows=16)
+    key = "teacher/hidden/c/0/0/0"
+    return key, root / "big.zarr" / key
+
+
+def _raw_get(s: socket.socket, path: str, extra: str = "") -> tuple[int, int, bytes]:
+    """Send a GET on a raw socket; returns (status, Content-Length, the body bytes read with the head)."""
+    s.sendall(f"GET {path} HTTP/1.1\r\nHost: x\r\n{extra}\r\n".encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        got = s.recv(65536)
+        assert got, head
+        head += got
+    head, body = head.split(b"\r\n\r\n", 1)
+    status = int(head.split()[1])
+    length = int(re.search(rb"(?im)^content-length: *(\d+)", head).group(1))
+    return status, length, body
+
+
+def test_mapped_blocks_whole_and_ranged(tmp_path: Path) -> None:
+    """Blocks of >= 1 MiB are sent from a mapping of the file: whole objects, ranges and multipart
+    ranges that start anywhere (not page aligned) arrive byte for byte."""
+    key, path = _big_cache(tmp_path / "r", 2)
+    want = path.read_bytes()
+    with live_server(ServerConfig(root=tmp_path / "r", port=0, chunk_bytes=3 * 1024 * 1024 + 5)) as base:
+        url = f"{base}/v1/caches/big.zarr/objects/{key}"
+        r = httpx.get(url, timeout=60)
+        assert r.status_code == 200 and len(r.content) == len(want) and r.content == want
+        part = httpx.get(url, headers={"Range": "bytes=4097-20000000"}, timeout=60)
+        assert part.status_code == 206 and part.content == want[4097:20000001]
+        multi = httpx.get(url, headers={"Range": "bytes=1-2000000,9999999-19999999"}, timeout=60)
+        assert multi.status_code == 206
+        body = multi.content
+        assert want[1:2000001] in body and want[9999999:20000000] in body
+
+
+def test_object_truncated_while_served(tmp_path: Path) -> None:
+    """A shard file cut short under a response in flight: that connection breaks (the client gets
+    fewer bytes than Content-Length, never other bytes), and the server process lives on. The
+    blocks already handed to the socket are mappings of the file, which only the kernel reads:
+    it fails the copy (EFAULT) instead of killing the process (SIGBUS)."""
+    key, path = _big_cache(tmp_path / "r", 3)
+    want = path.read_bytes()
+    with live_server(ServerConfig(root=tmp_path / "r", port=0, chunk_bytes=8 * 1024 * 1024)) as base:
+        host, port = base.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port))) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 64 * 1024)  # keep blocks waiting in the server
+            s.settimeout(30)
+            status, length, body = _raw_get(s, f"/v1/caches/big.zarr/objects/{key}")
+            assert status == 200 and length == len(want)
+            while len(body) < 1 << 20:
+                body += s.recv(65536)
+            time.sleep(0.3)  # the server now holds a mapped block it could not send yet
+            os.truncate(path, 4096)
+            while chunk := s.recv(1 << 20):
+                body += chunk
+        assert len(body) < length
+        assert body == want[: len(body)]
+        assert httpx.get(f"{base}/healthz", timeout=30).status_code == 200
+        again = httpx.get(f"{base}/v1/caches/big.zarr/objects/{key}", timeout=30)
+        assert again.status_code == 200 and again.content == want[:4096]
+
+
 def _range_cases(size: int) -> list[tuple[str, int, slice | None]]:
     return [
         ("bytes=0-9", 206, slice(0, 10)),
