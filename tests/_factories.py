@@ -209,13 +209,15 @@ def random_arrays(rng: np.random.Generator, rows: int) -> dict[str, np.ndarray]:
 
 
 @contextlib.contextmanager
-def live_server(config: Any) -> Iterator[str]:
-    """``create_app(config)`` under a real uvicorn on a free loopback port; yields the base URL."""
+def live_server(config: Any, **uvicorn_overrides: Any) -> Iterator[str]:
+    """``create_app(config)`` under a real uvicorn on a free loopback port; yields the base URL
+    (``https://`` when ``uvicorn_overrides`` name an ``ssl_certfile``)."""
     import uvicorn
 
     from cachekit.server import create_app, uvicorn_options
 
-    options = {**uvicorn_options(config), "host": "127.0.0.1", "port": 0, "log_level": "warning"}
+    options = {**uvicorn_options(config), "host": "127.0.0.1", "port": 0, "log_level": "warning", **uvicorn_overrides}
+    scheme = "https" if options.get("ssl_certfile") else "http"
     server = uvicorn.Server(uvicorn.Config(create_app(config), **options))
     thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
     thread.start()
@@ -225,7 +227,7 @@ def live_server(config: Any) -> Iterator[str]:
             raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
     try:
-        yield f"http://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
+        yield f"{scheme}://127.0.0.1:{server.servers[0].sockets[0].getsockname()[1]}"
     finally:
         server.should_exit = True
         thread.join(timeout=20)
