@@ -21,12 +21,20 @@ What it measures
     Every pass checks the byte count; one pass per server is also checked against the file's
     xxh3-128 (and cachekit's ``X-Cachekit-Digest``), so no server is timed sending the wrong bytes.
 
+    Small requests (``--requests``, default 3000): one curl process makes that many 4 KiB range
+    requests (``Range: bytes=0-4095``, the shape of a Zarr client reading chunk indices and small
+    chunks) over ``--parallel`` (default 8) concurrent keep-alive connections (``curl -Z``). Each
+    answer must be a 206. This load is bound by the server's per-request CPU, not by bytes, so it
+    is where ``--workers`` shows on a machine with few cores: requests/s of each server and its
+    ratio to ``cachekit-1``.
+
 How to run
     ./dev bench serve                                                # ~1 GB of disk, ~3 min
     /work/main/.venv/bin/python tools/bench/serve.py                 # the same (installs Debian's
                                                                      # nginx with apt-get if missing, as root)
     /work/main/.venv/bin/python tools/bench/serve.py --rows 512 --repeats 3
     /work/main/.venv/bin/python tools/bench/serve.py --only cachekit-1 --streams 1   # no nginx needed
+    /work/main/.venv/bin/python tools/bench/serve.py --only cachekit-1,cachekit-2 --streams 0 --requests 5000
 
     Data goes under ``--workdir`` (default /tmp/cachekit-bench-serve); removed unless ``--keep``
     (a kept cache is reused by the next run with the same ``--rows``/``--shard-rows``).
@@ -229,6 +237,18 @@ def curl_pass(base: str, keys: list[str], streams: int) -> tuple[int, float]:
     return total, time.perf_counter() - t0
 
 
+def curl_requests(base: str, keys: list[str], count: int, parallel: int, work: Path) -> tuple[int, float]:
+    """Requests answered 206 and wall seconds for ``count`` 4 KiB range requests over ``parallel``
+    keep-alive connections of one curl process (the keys in turn)."""
+    config = work / "requests.curl"
+    config.write_text("".join(f'url = "{base}{keys[i % len(keys)]}"\noutput = "/dev/null"\n' for i in range(count)))
+    t0 = time.perf_counter()
+    out = subprocess.run([CURL, "-s", "-Z", "--parallel-max", str(parallel), "-r", "0-4095", "-w", "%{http_code}\\n",
+                          "-K", str(config)], capture_output=True, check=True).stdout
+    secs = time.perf_counter() - t0
+    return out.split().count(b"206"), secs
+
+
 def check_bytes(server: Server, root: Path, key: str) -> None:
     """One object through curl must have the file's digest (and cachekit's header must agree)."""
     with tempfile.NamedTemporaryFile() as f:
@@ -247,8 +267,11 @@ def main() -> None:
     p.add_argument("--rows", type=int, default=2048, help="rows of the cache (default 2048: ~0.94 GB)")
     p.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256: ~117 MB objects)")
     p.add_argument("--repeats", type=int, default=5, help="timed passes per configuration (default 5)")
-    p.add_argument("--streams", default="1,4", help="concurrent curl streams to test (default 1,4)")
-    p.add_argument("--only", help="comma-separated servers: nginx-1, nginx-auto, cachekit-1, cachekit-4")
+    p.add_argument("--streams", default="1,4", help="concurrent curl streams to test (default 1,4; 0: no shard transfers)")
+    p.add_argument("--requests", type=int, default=3000, help="4 KiB range requests per small-request pass (default 3000; 0: none)")
+    p.add_argument("--parallel", type=int, default=8, help="concurrent connections of the small-request pass (default 8)")
+    p.add_argument("--only", help="comma-separated servers: nginx-1, nginx-auto, cachekit-1, cachekit-2, cachekit-4 "
+                   "(cachekit-N: --workers N)")
     p.add_argument("--workdir", default="/tmp/cachekit-bench-serve")
     p.add_argument("--keep", action="store_true", help="keep the cache for the next run")
     a = p.parse_args()
@@ -258,8 +281,8 @@ def main() -> None:
     root.mkdir(parents=True, exist_ok=True)
     keys = make_cache(root, a.rows, a.shard_rows)
     nbytes = sum((root / CACHE / k).stat().st_size for k in keys)
-    streams = [int(s) for s in a.streams.split(",")]
-    names = a.only.split(",") if a.only else ["nginx-1", "nginx-auto", "cachekit-1", "cachekit-4"]
+    streams = [int(s) for s in a.streams.split(",") if int(s) > 0]
+    names = a.only.split(",") if a.only else ["nginx-1", "nginx-auto", "cachekit-1", "cachekit-2", "cachekit-4"]
     if any(n.startswith("nginx") for n in names) and ensure_nginx() is None:
         sys.exit("nginx not found and not installable here: apt-get install -y nginx (or pass --only cachekit-1,cachekit-4)")
     print(f"{len(keys)} shard objects, {nbytes / 1e9:.2f} GB per stream per pass; {os.cpu_count()} cores; "
@@ -268,6 +291,7 @@ def main() -> None:
     servers: list[Server] = []
     results: dict[tuple[str, int], list[float]] = {}
     cpu_per_gb: dict[tuple[str, int], list[float]] = {}
+    rates: dict[str, list[float]] = {}
     try:
         for n in names:
             kind, _, w = n.partition("-")
@@ -276,6 +300,8 @@ def main() -> None:
             check_bytes(s, root, keys[0])
             for k in streams:
                 curl_pass(s.base, keys, k)  # warm-up: page cache, digests, connections
+            if a.requests:
+                curl_requests(s.base, keys, min(a.requests, 500), a.parallel, work)
         for _ in range(a.repeats):
             for k in streams:
                 for s in servers:
@@ -286,6 +312,11 @@ def main() -> None:
                         raise RuntimeError(f"{s.name}: received {total} bytes, expected {nbytes * k}")
                     results.setdefault((s.name, k), []).append(total / secs / 1e9)
                     cpu_per_gb.setdefault((s.name, k), []).append(cpu / (total / 1e9))
+            for s in servers if a.requests else []:
+                ok, secs = curl_requests(s.base, keys, a.requests, a.parallel, work)
+                if ok != a.requests:
+                    raise RuntimeError(f"{s.name}: {a.requests - ok} of {a.requests} small requests were not answered 206")
+                rates.setdefault(s.name, []).append(ok / secs)
     finally:
         for s in servers:
             s.stop()
@@ -294,8 +325,9 @@ def main() -> None:
 
     print()
     print(f"load average during the run: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores")
-    print("| server | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs nginx-auto | server CPU s/GB |")
-    print("|---|---|---|---|---|---|---|---|")
+    if streams:
+        print("| server | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs nginx-auto | server CPU s/GB |")
+        print("|---|---|---|---|---|---|---|---|")
     for k in streams:
         med_ref = {n: statistics.median(results[(n, k)]) for n in ("nginx-1", "nginx-auto") if (n, k) in results}
         best_ref = {n: max(results[(n, k)]) for n in ("nginx-1", "nginx-auto") if (n, k) in results}
@@ -308,6 +340,15 @@ def main() -> None:
 
             print(f"| {s.name} | {k} | {med:.2f} | {best:.2f} | {ratio(med, med_ref, 'nginx-1')} | {ratio(best, best_ref, 'nginx-1')} "
                   f"| {ratio(best, best_ref, 'nginx-auto')} | {statistics.median(cpu_per_gb[(s.name, k)]):.2f} |")
+    if rates:
+        print()
+        print(f"small requests: {a.requests} x 4 KiB ranges over {a.parallel} connections per pass")
+        print("| server | median requests/s | best requests/s | median vs cachekit-1 |")
+        print("|---|---|---|---|")
+        ref = statistics.median(rates["cachekit-1"]) if "cachekit-1" in rates else None
+        for s in servers:
+            med = statistics.median(rates[s.name])
+            print(f"| {s.name} | {med:,.0f} | {max(rates[s.name]):,.0f} | {f'{med / ref:.2f}x' if ref else '-'} |")
 
 
 if __name__ == "__main__":
