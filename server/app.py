@@ -3,7 +3,8 @@
 ``create_app(config)`` builds a fresh app; all state (the catalog of caches, metrics, the I/O thread
 pool, remembered digests, the token) lives on ``app.state``, nothing at module level. ``serve``
 runs it under uvicorn; with ``workers > 1`` uvicorn's supervisor spawns processes that each call
-:func:`app_from_env`. Endpoints, headers and status codes: docs/server.md (and ``/openapi.json``).
+:func:`app_from_env` and count their metrics together (:mod:`cachekit.server.metrics`).
+Endpoints, headers and status codes: docs/server.md (and ``/openapi.json``).
 
 Run it::
 
@@ -33,7 +34,7 @@ from ..schemas import API_VERSION, CacheEntry, CacheList, ErrorBody, Health, Man
 from .catalog import Catalog, ServedCache
 from .config import ServerConfig, read_token
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
-from .metrics import Metrics
+from .metrics import Metrics, workers_directory
 from .middleware import ApiError, AuthMiddleware, MetricsMiddleware, ReadOnlyMiddleware, error_response
 from .objects import DIGEST_ALGORITHM, DIGEST_HEADER, DigestCache, ObjectResponse, content_type_for, new_boundary, object_etag
 from .paths import ObjectNotFound, OpenObject, key_segments, open_beneath, split_target
@@ -124,9 +125,10 @@ async def healthz(request: Request) -> Health:
 
 
 async def metrics(request: Request) -> Response:
-    """Prometheus text format (version 0.0.4) of this process's counters."""
-    caches = request.app.state.catalog.caches
-    text = request.app.state.metrics.render(Counter(c.status for c in caches.values()))
+    """Prometheus text format (version 0.0.4); with several workers, the totals over all of them."""
+    state = request.app.state
+    # Off the event loop: in multiprocess mode rendering reads every worker's files.
+    text = await asyncio.get_running_loop().run_in_executor(state.io, state.metrics.render)
     return Response(text, media_type=METRICS_CONTENT_TYPE)
 
 
@@ -280,12 +282,14 @@ async def _internal_error(request: Request, exc: Exception) -> Response:
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     loop = asyncio.get_running_loop()
+    app.state.metrics.forget_dead_processes()
     caches = await loop.run_in_executor(app.state.io, app.state.catalog.scan)
     served = sorted(n for n, c in caches.items() if c.served)
     log.info("serving %d of %d cache(s) under %s: %s", len(served), len(caches), app.state.catalog.root, ", ".join(served) or "-")
     try:
         yield
     finally:
+        app.state.metrics.retire()
         app.state.io.shutdown(wait=False, cancel_futures=True)
 
 
@@ -303,8 +307,9 @@ def create_app(config: ServerConfig) -> FastAPI:
     )
     io = ThreadPoolExecutor(max_workers=config.io_threads, thread_name_prefix="cachekit-serve")
     app.state.config = config
-    app.state.catalog = Catalog(str(config.root))
-    app.state.metrics = Metrics()
+    catalog = Catalog(str(config.root))
+    app.state.catalog = catalog
+    app.state.metrics = Metrics(lambda: Counter(c.status for c in catalog.caches.values()))
     app.state.io = io
     app.state.digests = DigestCache(config.digest_cache_entries, io)
     app.state.scan_task = None
@@ -399,7 +404,12 @@ def uvicorn_options(config: ServerConfig) -> dict[str, Any]:
 
 
 def serve(config: ServerConfig) -> None:
-    """Run the server in the foreground until interrupted (uvicorn, see :func:`uvicorn_options`)."""
+    """Run the server in the foreground until interrupted (uvicorn, see :func:`uvicorn_options`).
+
+    With ``workers > 1`` the workers count in prometheus_client's multiprocess mode, so that any of
+    them answers ``/metrics`` with the totals: in ``PROMETHEUS_MULTIPROC_DIR`` when it is set, else in
+    a private temporary directory removed at exit (:func:`cachekit.server.metrics.workers_directory`).
+    """
     import uvicorn
 
     config.validate()
@@ -407,7 +417,8 @@ def serve(config: ServerConfig) -> None:
     if config.workers == 1:
         uvicorn.run(create_app(config), **common)
         return
-    # Worker processes are spawned and import the app by name; they read the configuration from
-    # the environment they inherit from this process.
+    # Worker processes are spawned and import the app by name; they read the configuration, and
+    # prometheus_client its multiprocess directory, from the environment they inherit from here.
     os.environ.update(config.to_env())
-    uvicorn.run("cachekit.server.app:app_from_env", factory=True, workers=config.workers, **common)
+    with workers_directory():
+        uvicorn.run("cachekit.server.app:app_from_env", factory=True, workers=config.workers, **common)

@@ -1,9 +1,18 @@
-"""Request metrics in the Prometheus text exposition format (version 0.0.4), written by hand.
+"""Request metrics through prometheus_client, summed over every worker of ``cachekit serve --workers N``.
 
-prometheus_client is not a dependency (yet); this module keeps to the small part of the format the
-server needs and gets it exactly right: ``# HELP`` / ``# TYPE`` lines, counters named ``*_total``,
-label values escaped (backslash, double quote, newline), histograms as cumulative ``_bucket``
-series ending in ``le="+Inf"`` plus ``_sum`` and ``_count``, and samples of one metric together.
+With ``--workers N`` uvicorn's supervisor spawns N processes sharing the listening socket, and a
+scrape of ``/metrics`` reaches whichever worker accepts the connection; for every scrape to report
+the server's totals, the workers count in prometheus_client's multiprocess mode: each process writes
+its values to memory-mapped files (one per process and kind of metric) in the directory named by
+``PROMETHEUS_MULTIPROC_DIR``, and the answering worker renders the merge of all the files.
+prometheus_client chooses where values live once, when it is first imported, from that variable; so
+:func:`cachekit.server.app.serve` sets it (:func:`workers_directory`) before the workers are spawned,
+and a :class:`Metrics` asks which choice was made (:func:`multiprocess_dir`) instead of reading the
+variable again.
+
+Without the variable (``--workers 1``, apps created in-process by tests) values live in the process
+and every :class:`Metrics` renders its own :class:`~prometheus_client.CollectorRegistry`: several apps
+in one process never share a series, and prometheus_client's global registry is never touched.
 
 Metrics (``endpoint`` is the route template, e.g. ``/v1/caches/{name}/objects/{key}``, never the raw
 path, so the label set stays small):
@@ -12,111 +21,173 @@ path, so the label set stays small):
 * ``cachekit_http_response_body_bytes_total{endpoint}``: body bytes handed to the server;
 * ``cachekit_http_errors_total{endpoint,status}``: responses with status >= 400;
 * ``cachekit_http_request_duration_seconds{endpoint}``: time from request to last body byte;
-* ``cachekit_http_requests_in_progress{endpoint}``: responses being sent now;
-* ``cachekit_caches{status}``: caches found at the last scan, by status.
+* ``cachekit_http_requests_in_progress{endpoint}``: responses being sent now. Multiprocess mode
+  ``livesum``: the sum over live workers; a worker's share leaves the sum when it stops
+  (:meth:`Metrics.retire`) or, if it was killed, when the next worker starts
+  (:meth:`Metrics.forget_dead_processes`);
+* ``cachekit_caches{status}``: caches found at the last scan, by status. Never stored in files:
+  computed at scrape time from the answering worker's catalog. Every worker scans the same root, so
+  they agree up to one rescan interval; a sum over workers would count each cache N times, and the
+  value a worker set last would keep statuses no cache has any more.
 
-Each server process counts for itself; with ``--workers N`` a scrape reads the worker that happened
-to answer (docs/server.md).
+The exposition is the text format 0.0.4 (:data:`CONTENT_TYPE`), escaping by prometheus_client. The
+``*_created`` samples it adds in single-process mode (multiprocess mode has none) are left out, so a
+scrape shows the same series with one worker or many.
 """
 
 from __future__ import annotations
 
-import math
-import threading
-from collections import defaultdict
-from collections.abc import Iterable, Mapping
+import contextlib
+import glob
+import logging
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Iterator, Mapping
 
-__all__ = ["DEFAULT_BUCKETS", "CONTENT_TYPE", "Metrics"]
+from prometheus_client import CONTENT_TYPE_PLAIN_0_0_4, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import multiprocess, values
+from prometheus_client.metrics import MetricWrapperBase
+from prometheus_client.metrics_core import GaugeMetricFamily, Metric
 
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+from ..errors import ConfigError
+
+__all__ = ["CONTENT_TYPE", "DEFAULT_BUCKETS", "MULTIPROC_ENV", "Metrics", "multiprocess_dir", "workers_directory"]
+
+log = logging.getLogger("cachekit.server")
+
+CONTENT_TYPE = CONTENT_TYPE_PLAIN_0_0_4
+MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
 #: Seconds: small metadata requests (sub-ms) up to whole-shard transfers of a few hundred MB.
 DEFAULT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
-Labels = tuple[tuple[str, str], ...]
+
+def multiprocess_dir() -> str | None:
+    """The directory this process counts in under multiprocess mode; None when values live in-process.
+
+    The mode is prometheus_client's choice at its first import (``values.ValueClass``): a variable set
+    later changes nothing, and is logged: this process's counts would be missing from the sums.
+    """
+    path = os.environ.get(MULTIPROC_ENV)
+    if not values.ValueClass._multiprocess:
+        if path is not None:
+            log.warning("%s is set, but prometheus_client was imported before it was: this process counts for itself",
+                        MULTIPROC_ENV)
+        return None
+    if not path or not os.path.isdir(path):
+        raise ConfigError(f"{MULTIPROC_ENV}={path!r} is not a directory")
+    return path
 
 
-def _escape(value: str) -> str:
-    return value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+@contextlib.contextmanager
+def workers_directory() -> Iterator[str]:
+    """``PROMETHEUS_MULTIPROC_DIR`` for worker processes started inside the block; yields its path.
+
+    A directory the user named is used as it is and kept (empty it between runs: its counters
+    would otherwise be added to the new ones). Otherwise a private one (mode 0700) is made, named in
+    this process's environment, which spawned workers inherit, and removed with the variable at exit.
+    """
+    given = os.environ.get(MULTIPROC_ENV)
+    if given is not None:
+        if not os.path.isdir(given):
+            raise ConfigError(f"{MULTIPROC_ENV}={given!r} is not a directory")
+        yield given
+        return
+    with tempfile.TemporaryDirectory(prefix="cachekit-metrics-") as path:
+        os.environ[MULTIPROC_ENV] = path
+        try:
+            yield path
+        finally:
+            del os.environ[MULTIPROC_ENV]
 
 
-def _labels(labels: Labels, extra: tuple[str, str] | None = None) -> str:
-    items = list(labels) + ([extra] if extra else [])
-    if not items:
-        return ""
-    return "{" + ",".join(f'{k}="{_escape(v)}"' for k, v in items) + "}"
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # someone else's process, alive
+    return True
 
 
-def _number(v: float) -> str:
-    if math.isinf(v):
-        return "+Inf" if v > 0 else "-Inf"
-    if float(v).is_integer() and abs(v) < 2**53:
-        return str(int(v))
-    return repr(float(v))
+class _InProcess:
+    """A single-process app's own metrics, without prometheus_client's ``*_created`` samples."""
+
+    def __init__(self, metrics: Iterable[MetricWrapperBase]):
+        self.metrics = tuple(metrics)
+
+    def collect(self) -> Iterator[Metric]:
+        for metric in self.metrics:
+            for family in metric.collect():
+                family.samples = [s for s in family.samples if not s.name.endswith("_created")]
+                yield family
+
+
+class _Caches:
+    """``cachekit_caches{status}``, computed at each scrape from the answering process's catalog."""
+
+    def __init__(self, caches_by_status: Callable[[], Mapping[str, int]]):
+        self.caches_by_status = caches_by_status
+
+    def collect(self) -> Iterator[Metric]:
+        family = GaugeMetricFamily("cachekit_caches", "Caches found under the root at the last scan, by status.",
+                                   labels=("status",))
+        for status, n in sorted(self.caches_by_status().items()):
+            family.add_metric((status,), n)
+        yield family
 
 
 class Metrics:
-    """Counters and one latency histogram per endpoint; thread-safe, no global registry."""
+    """One app's metrics: what :class:`~cachekit.server.middleware.MetricsMiddleware` records and
+    ``/metrics`` renders; ``caches_by_status`` is called at each scrape."""
 
-    def __init__(self, buckets: Iterable[float] = DEFAULT_BUCKETS):
-        self.buckets = tuple(sorted(buckets))
-        self._lock = threading.Lock()
-        self._requests: dict[Labels, int] = defaultdict(int)
-        self._bytes: dict[Labels, int] = defaultdict(int)
-        self._errors: dict[Labels, int] = defaultdict(int)
-        self._in_progress: dict[Labels, int] = defaultdict(int)
-        self._hist_counts: dict[Labels, list[int]] = {}
-        self._hist_sum: dict[Labels, float] = defaultdict(float)
+    def __init__(self, caches_by_status: Callable[[], Mapping[str, int]], buckets: Iterable[float] = DEFAULT_BUCKETS):
+        self.directory = multiprocess_dir()
+        # registry=None: nothing goes into prometheus_client's global registry.
+        self.requests = Counter("cachekit_http_requests", "HTTP responses sent.", ("endpoint", "method", "status"), registry=None)
+        self.body_bytes = Counter("cachekit_http_response_body_bytes", "HTTP response body bytes sent.", ("endpoint",),
+                                  registry=None)
+        self.errors = Counter("cachekit_http_errors", "HTTP responses with status >= 400.", ("endpoint", "status"), registry=None)
+        self.duration = Histogram("cachekit_http_request_duration_seconds",
+                                  "Time from request to the last body byte handed to the server.", ("endpoint",),
+                                  buckets=tuple(sorted(buckets)), registry=None)
+        self.in_progress = Gauge("cachekit_http_requests_in_progress", "HTTP responses being sent.", ("endpoint",),
+                                 multiprocess_mode="livesum", registry=None)
+        self.registry = CollectorRegistry()
+        if self.directory is None:
+            self.registry.register(_InProcess((self.requests, self.body_bytes, self.errors, self.in_progress, self.duration)))
+        else:
+            multiprocess.MultiProcessCollector(self.registry, path=self.directory)
+        self.registry.register(_Caches(caches_by_status))
 
     def started(self, endpoint: str) -> None:
         """A response began."""
-        with self._lock:
-            self._in_progress[(("endpoint", endpoint),)] += 1
+        self.in_progress.labels(endpoint).inc()
 
     def observe(self, endpoint: str, method: str, status: int, body_bytes: int, seconds: float) -> None:
         """A response ended (``started`` was called for it)."""
-        ep = (("endpoint", endpoint),)
-        with self._lock:
-            self._in_progress[ep] -= 1
-            self._requests[(("endpoint", endpoint), ("method", method), ("status", str(status)))] += 1
-            self._bytes[ep] += body_bytes
-            if status >= 400:
-                self._errors[(("endpoint", endpoint), ("status", str(status)))] += 1
-            counts = self._hist_counts.setdefault(ep, [0] * (len(self.buckets) + 1))
-            for i, le in enumerate(self.buckets):
-                if seconds <= le:
-                    counts[i] += 1
-                    break
-            else:
-                counts[-1] += 1
-            self._hist_sum[ep] += seconds
+        self.in_progress.labels(endpoint).dec()
+        self.requests.labels(endpoint, method, str(status)).inc()
+        self.body_bytes.labels(endpoint).inc(body_bytes)
+        if status >= 400:
+            self.errors.labels(endpoint, str(status)).inc()
+        self.duration.labels(endpoint).observe(seconds)
 
-    def render(self, caches_by_status: Mapping[str, int] | None = None) -> str:
-        """The exposition text of every metric."""
-        out: list[str] = []
+    def render(self) -> bytes:
+        """The exposition text (:data:`CONTENT_TYPE`): in multiprocess mode, the totals of every process."""
+        return generate_latest(self.registry)
 
-        def family(name: str, kind: str, help_: str, samples: Mapping[Labels, float]) -> None:
-            out.append(f"# HELP {name} {help_}")
-            out.append(f"# TYPE {name} {kind}")
-            for labels in sorted(samples):
-                out.append(f"{name}{_labels(labels)} {_number(samples[labels])}")
+    def forget_dead_processes(self) -> None:
+        """Drop the live gauges (in-progress) of processes that died without :meth:`retire`, e.g. a
+        killed worker that uvicorn replaced; a no-op in single-process mode."""
+        if self.directory is None:
+            return
+        for path in glob.glob(os.path.join(glob.escape(self.directory), "gauge_live*_*.db")):
+            pid = os.path.basename(path).removesuffix(".db").rsplit("_", 1)[-1]
+            if pid.isdigit() and not _alive(int(pid)):
+                multiprocess.mark_process_dead(int(pid), self.directory)
 
-        with self._lock:
-            family("cachekit_http_requests_total", "counter", "HTTP responses sent.", dict(self._requests))
-            family("cachekit_http_response_body_bytes_total", "counter", "HTTP response body bytes sent.", dict(self._bytes))
-            family("cachekit_http_errors_total", "counter", "HTTP responses with status >= 400.", dict(self._errors))
-            family("cachekit_http_requests_in_progress", "gauge", "HTTP responses being sent.", dict(self._in_progress))
-            name = "cachekit_http_request_duration_seconds"
-            out.append(f"# HELP {name} Time from request to the last body byte handed to the server.")
-            out.append(f"# TYPE {name} histogram")
-            for labels in sorted(self._hist_counts):
-                cumulative = 0
-                counts = self._hist_counts[labels]
-                for le, c in zip((*self.buckets, math.inf), counts, strict=True):
-                    cumulative += c
-                    out.append(f"{name}_bucket{_labels(labels, ('le', _number(le)))} {cumulative}")
-                out.append(f"{name}_sum{_labels(labels)} {_number(self._hist_sum[labels])}")
-                out.append(f"{name}_count{_labels(labels)} {cumulative}")
-        if caches_by_status is not None:
-            family("cachekit_caches", "gauge", "Caches found under the root at the last scan, by status.",
-                   {(("status", s),): n for s, n in caches_by_status.items()})
-        return "\n".join(out) + "\n"
+    def retire(self) -> None:
+        """This process stops serving: its share of the live gauges leaves the sums (multiprocess mode)."""
+        if self.directory is not None:
+            multiprocess.mark_process_dead(os.getpid(), self.directory)

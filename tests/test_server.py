@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import http.client
 import json
 import os
 import random
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,7 +37,7 @@ from hypothesis import strategies as st
 from cachekit.reader import CacheReader
 from cachekit.schemas import CacheList, ErrorBody, Health, Manifest
 from cachekit.server import ServerConfig, create_app
-from cachekit.server.metrics import Metrics
+from cachekit.server.metrics import MULTIPROC_ENV, Metrics
 from cachekit.server.ranges import ByteRange, Unsatisfiable, parse_range, satisfiable_ranges
 
 from ._factories import BF16, as_bytes, create_writer, live_server, random_arrays, shard_data, source_digest, write_cache
@@ -573,12 +576,13 @@ def test_client_disconnect_stops_the_response(tmp_path: Path) -> None:
         deadline = time.monotonic() + 20
         ep = 'endpoint="/v1/caches/{name}/objects/{key}"'
         while time.monotonic() < deadline:
-            text = httpx.get(f"{base}/metrics", timeout=30).text
-            if f"cachekit_http_requests_in_progress{{{ep}}} 0" in text and open_fds() <= baseline:
+            metrics = _parse_metrics(httpx.get(f"{base}/metrics", timeout=30).text)
+            if metrics[f"cachekit_http_requests_in_progress{{{ep}}}"] == 0 and open_fds() <= baseline:
                 break
             time.sleep(0.05)
         assert open_fds() <= baseline
-        sent = float(re.search(rf"cachekit_http_response_body_bytes_total\{{{re.escape(ep)}\}} (\S+)", text).group(1))
+        assert metrics[f"cachekit_http_requests_in_progress{{{ep}}}"] == 0
+        sent = metrics[f"cachekit_http_response_body_bytes_total{{{ep}}}"]
         assert sent < 4 * size / 2, (sent, size)  # stopped early, not read to the end for nobody
 
 
@@ -613,7 +617,9 @@ def test_metrics_prometheus_format(client: httpx.Client) -> None:
         time.sleep(0.05)
     r = client.get(f"{OBJ}/teacher/hidden/c/3/0/0")
     client.get(f"{OBJ}/missing")
-    after = _parse_metrics(client.get("/metrics").text)
+    scrape = client.get("/metrics")
+    assert scrape.headers["content-type"] == "text/plain; version=0.0.4; charset=utf-8"
+    after = _parse_metrics(scrape.text)
     ok = f'cachekit_http_requests_total{{endpoint="{ep}",method="GET",status="200"}}'
     assert after[ok] == before.get(ok, 0) + 1
     nf = f'cachekit_http_errors_total{{endpoint="{ep}",status="404"}}'
@@ -630,12 +636,34 @@ def test_metrics_prometheus_format(client: httpx.Client) -> None:
 
 
 def test_metrics_label_escaping() -> None:
-    m = Metrics(buckets=(0.1, 1.0))
-    m.started('a"b\\c\nd')
-    m.observe('a"b\\c\nd', "GET", 200, 5, 0.5)
-    text = m.render()
-    assert 'endpoint="a\\"b\\\\c\\nd"' in text
-    assert 'le="+Inf"} 1' in text and 'le="0.1"} 0' in text
+    """Label values a route template or a status could hold come back intact through a parser."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    weird = 'a"b\\c\nd{}=,'
+    m = Metrics(lambda: {weird: 3}, buckets=(0.1, 1.0))
+    m.started(weird)
+    m.observe(weird, "GET", 404, 5, 0.5)
+    text = m.render().decode()
+    assert 'endpoint="a\\"b\\\\c\\nd{}=,"' in text
+    samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+               for family in text_string_to_metric_families(text) for s in family.samples}
+    assert samples[("cachekit_http_errors_total", (("endpoint", weird), ("status", "404")))] == 1
+    assert samples[("cachekit_caches", (("status", weird),))] == 3
+    h = "cachekit_http_request_duration_seconds"
+    assert [samples[(f"{h}_bucket", (("endpoint", weird), ("le", le)))] for le in ("0.1", "1.0", "+Inf")] == [0, 1, 1]
+    assert samples[(f"{h}_count", (("endpoint", weird),))] == 1 and samples[(f"{h}_sum", (("endpoint", weird),))] == 0.5
+    # The same series as in multiprocess mode: no *_created samples.
+    assert not [name for name, _ in samples if name.endswith("_created")]
+    assert _parse_metrics(text)  # and the test's own parser reads it too
+
+
+def test_metrics_of_two_apps_are_separate(tmp_path: Path) -> None:
+    """No global registry: each app (and each Metrics) counts for itself."""
+    a, b = create_app(ServerConfig(root=tmp_path)), create_app(ServerConfig(root=tmp_path))
+    a.state.metrics.started("/x")
+    a.state.metrics.observe("/x", "GET", 200, 7, 0.01)
+    assert 'cachekit_http_requests_total{endpoint="/x",method="GET",status="200"} 1.0' in a.state.metrics.render().decode()
+    assert b"/x" not in b.state.metrics.render()
 
 
 # -- Zarr clients open a served cache directly -----------------------------------------------------------
@@ -772,10 +800,55 @@ def test_cli_refuses_a_bad_root(tmp_path: Path) -> None:
     assert "is not a directory" in proc.stderr and "workers" in proc.stderr
 
 
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_cli_refuses_a_missing_metrics_directory(tmp_path: Path, workers: str) -> None:
+    proc = run_cli("serve", str(tmp_path), "--port", "0", "--workers", workers, env={MULTIPROC_ENV: str(tmp_path / "nope")}, check=2)
+    assert f"{MULTIPROC_ENV}=" in proc.stderr and "is not a directory" in proc.stderr
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def _serve_cli(root: Path, *args: str, env: dict[str, str] | None = None) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """``cachekit serve ROOT --workers 2 ARGS`` in a fresh interpreter, as a user runs it; yields the
+    supervisor and the base URL once it answers. Stopped as a user stops it, SIGTERM to the supervisor
+    (which stops its workers and cleans up); killed only if it is not gone 20 s later."""
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", "2", *args],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"server did not start: {proc.stdout.read().decode() if proc.stdout else ''}")
+            time.sleep(0.2)
+        yield proc, base
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _workers(proc: subprocess.Popen[bytes]) -> list[psutil.Process]:
+    """The supervisor's two uvicorn workers (not multiprocessing's resource tracker)."""
+    workers = [p for p in psutil.Process(proc.pid).children(recursive=True) if "multiprocessing" not in " ".join(p.cmdline())
+               or "spawn_main" in " ".join(p.cmdline())]
+    workers = [p for p in workers if "resource_tracker" not in " ".join(p.cmdline())]
+    assert len(workers) == 2, [p.cmdline() for p in workers]
+    return workers
 
 
 @pytest.fixture(scope="module")
@@ -795,31 +868,13 @@ def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
     both workers serving, memory of the server and of the clients bounded."""
     token_file = tmp_path / "token"
     token_file.write_text(TOKEN)
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cachekit", "serve", str(big_root), "--port", str(port), "--workers", "2",
-                             "--token-file", str(token_file)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {TOKEN}"}
     cache = big_root / "big.zarr"
     keys = sorted(str(p.relative_to(cache)) for p in cache.rglob("*") if p.is_file())
     files = {k: (cache / k).read_bytes() for k in keys}
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server did not start: {proc.stdout.read().decode() if proc.stdout else ''}")
-            time.sleep(0.2)
-        server = psutil.Process(proc.pid)
-        workers = [p for p in server.children(recursive=True) if "multiprocessing" not in " ".join(p.cmdline())
-                   or "spawn_main" in " ".join(p.cmdline())]
-        workers = [p for p in workers if "resource_tracker" not in " ".join(p.cmdline())]
-        assert len(workers) == 2, [p.cmdline() for p in workers]
+    with _serve_cli(big_root, "--token-file", str(token_file)) as (proc, base):
+        port = int(base.rsplit(":", 1)[1])
+        workers = _workers(proc)
         rss_before = {p.pid: p.memory_info().rss for p in workers}
         me = psutil.Process()
         client_rss_before = me.memory_info().rss
@@ -900,10 +955,126 @@ def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
         for pid, peak in peak_server.items():
             assert peak - rss_before[pid] < 400 * 2**20, (pid, peak - rss_before[pid])
         assert peak_client - client_rss_before < 300 * 2**20
-    finally:
-        os.killpg(proc.pid, 15)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, 9)
-            proc.wait()
+
+
+def _get(conn: http.client.HTTPConnection, path: str) -> tuple[int, bytes]:
+    conn.request("GET", path)
+    r = conn.getresponse()
+    return r.status, r.read()
+
+
+def _answered_by(workers: list[psutil.Process], conn: http.client.HTTPConnection, port: int) -> int:
+    """The pid of the worker holding ``conn``'s connection (kept alive after each response)."""
+    client_port = conn.sock.getsockname()[1]
+    for p in workers:
+        if any(c.raddr and c.raddr.port == client_port and c.laddr.port == port for c in p.net_connections("tcp")):
+            return p.pid
+    raise AssertionError(f"no worker holds the connection from port {client_port}")
+
+
+@pytest.mark.parametrize("given_dir", [False, True], ids=["private-dir", "given-dir"])
+def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: bool) -> None:
+    """`cachekit serve --workers 2`: every scrape, whichever worker answers it, reports exactly the
+    requests both workers served; a killed worker's finished requests stay counted and its response
+    in flight leaves the in-progress gauge. The multiprocess directory is a private one removed at
+    exit, or the user's, used and kept."""
+    env = {k: v for k, v in os.environ.items() if k != MULTIPROC_ENV}
+    if given_dir:
+        env[MULTIPROC_ENV] = str(tmp_path / "prom")
+        (tmp_path / "prom").mkdir()
+    ep = "/v1/caches/{name}/objects/{key}"
+    obj = "/v1/caches/big.zarr/objects"
+    with _serve_cli(big_root, env=env) as (proc, base):
+        port = int(base.rsplit(":", 1)[1])
+        workers = _workers(proc)
+        directory = workers[0].environ()[MULTIPROC_ENV]
+        assert {w.environ()[MULTIPROC_ENV] for w in workers} == {directory}
+        if given_dir:
+            assert directory == env[MULTIPROC_ENV]
+        else:
+            assert Path(directory).name.startswith("cachekit-metrics-") and Path(directory).stat().st_mode & 0o777 == 0o700
+
+        # An exact number of requests over new connections, until each worker has served several.
+        found, missing, listed, body = 0, 0, 0, 0
+        connections: Counter[int] = Counter()
+        for i in range(200):
+            if len(connections) == 2 and min(connections.values()) >= 3:
+                break
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+            try:
+                for _ in range(1 + i % 3):
+                    status, data = _get(conn, f"{obj}/zarr.json")
+                    assert status == 200
+                    found, body = found + 1, body + len(data)
+                    status, data = _get(conn, f"{obj}/missing")
+                    assert status == 404
+                    missing, body = missing + 1, body + len(data)
+                assert _get(conn, "/v1/caches")[0] == 200
+                listed += 1
+                connections[_answered_by(workers, conn, port)] += 1
+            finally:
+                conn.close()
+        assert set(connections) == {w.pid for w in workers}, connections
+        want = {f'cachekit_http_requests_total{{endpoint="{ep}",method="GET",status="200"}}': found,
+                f'cachekit_http_requests_total{{endpoint="{ep}",method="GET",status="404"}}': missing,
+                f'cachekit_http_errors_total{{endpoint="{ep}",status="404"}}': missing,
+                'cachekit_http_requests_total{endpoint="/v1/caches",method="GET",status="200"}': listed,
+                f'cachekit_http_response_body_bytes_total{{endpoint="{ep}"}}': body,
+                f'cachekit_http_request_duration_seconds_count{{endpoint="{ep}"}}': found + missing,
+                f'cachekit_http_request_duration_seconds_bucket{{endpoint="{ep}",le="+Inf"}}': found + missing,
+                f'cachekit_http_requests_in_progress{{endpoint="{ep}"}}': 0,
+                'cachekit_caches{status="complete"}': 1}
+
+        def scrape_every_worker() -> None:
+            """Scrapes over new connections until each worker answered twice; every one has the totals."""
+            answered: Counter[int] = Counter()
+            for _ in range(200):
+                if len(answered) == 2 and min(answered.values()) >= 2:
+                    break
+                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+                try:
+                    status, text = _get(conn, "/metrics")
+                    pid = _answered_by(workers, conn, port)
+                finally:
+                    conn.close()
+                assert status == 200
+                got = _parse_metrics(text.decode())
+                assert {k: got.get(k) for k in want} == want, pid
+                answered[pid] += 1
+            assert set(answered) == {w.pid for w in workers}, answered
+
+        scrape_every_worker()
+
+        # Kill a worker in the middle of a response: uvicorn starts another, which drops the dead
+        # worker's in-progress share; the dead worker's finished requests stay in the totals.
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        conn.request("GET", f"{obj}/teacher/hidden/c/0/0/0")
+        conn.getresponse().read(1024)
+        victim = _answered_by(workers, conn, port)
+        psutil.Process(victim).kill()
+        conn.close()
+        deadline = time.monotonic() + 90
+        while True:
+            assert time.monotonic() < deadline, "no replacement worker answered"
+            time.sleep(0.2)
+            try:
+                workers = _workers(proc)
+            except (AssertionError, psutil.Error):
+                continue  # the dead worker not reaped yet, or the new one still starting
+            fresh = {w.pid for w in workers} - {victim}
+            if len(fresh) < 2:
+                continue
+            with contextlib.suppress(OSError, AssertionError, psutil.Error):
+                probe = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+                try:
+                    if _get(probe, "/healthz")[0] == 200 and _answered_by(workers, probe, port) not in connections:
+                        break  # the replacement serves: its startup has run
+                finally:
+                    probe.close()
+        scrape_every_worker()
+
+    if given_dir:  # kept, with the counters; every worker's live gauges retired
+        left = os.listdir(directory)
+        assert any(f.startswith("counter_") for f in left) and not any(f.startswith("gauge_live") for f in left), left
+    else:
+        assert not os.path.exists(directory)
