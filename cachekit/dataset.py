@@ -32,9 +32,10 @@ stream will take from it. The dataset reads those rows once (the whole shard in 
 array, or just their chunks for the part of a shard at a stream's edge), keeps them until the
 stream's last batch that uses them, then drops them; a shard used by one batch is read for it alone.
 A worker therefore holds about ``window_shards + 1`` shards of the selected arrays and decodes each
-chunk about once per epoch. With any other sampler every batch is read on its own, each chunk it
-touches decoded once. ``stats`` counts bytes decoded and delivered (:class:`ReadStats`; read
-amplification = decoded / delivered).
+chunk about once per epoch. Windows belong to one pass over the sampler (``PlannedBatch.run``): a
+pass cut short leaves nothing that a later pass could use. With any other sampler every batch is
+read on its own, each chunk it touches decoded once. ``stats`` counts bytes decoded and delivered
+(:class:`ReadStats`; read amplification = decoded / delivered).
 
 Transport. A DataLoader worker normally returns each batch in freshly allocated shared memory, and
 first-touch page faults on it cost more than reading the rows (~0.9 GB/s on the benchmark machine);
@@ -193,8 +194,10 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         self._torch_dtype = {n: dtypes.to_torch(np.empty(0, dtypes.numpy_dtype(s.dtype))).dtype for n, s in self.specs.items()}
         self._reader: CacheReader | None = None
         self._pid: int | None = None
-        # stream -> shard -> (cache rows held, sorted; None: the whole shard), arrays of those rows
+        # stream -> shard -> (cache rows held, sorted; None: the whole shard), arrays of those rows,
+        # all for the sampler pass ``_run`` (PlannedBatch.run)
         self._windows: dict[int, dict[int, tuple[np.ndarray | None, dict[str, np.ndarray]]]] = {}
+        self._run: int | None = None
         self.stats = ReadStats()
 
     def _check_rows(self, rows: Sequence[int] | np.ndarray | None) -> np.ndarray | None:
@@ -212,7 +215,7 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state.update(_reader=None, _pid=None, _windows={}, stats=ReadStats())
+        state.update(_reader=None, _pid=None, _windows={}, _run=None, stats=ReadStats())
         return state
 
     @property
@@ -223,7 +226,7 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
             if r.fingerprint != self.fingerprint:
                 raise ChecksumError(f"{self.location} changed since this dataset was created (another cache fingerprint)",
                                     expected=self.fingerprint, actual=r.fingerprint)
-            self._reader, self._pid, self._windows, self.stats = r, os.getpid(), {}, ReadStats()
+            self._reader, self._pid, self._windows, self._run, self.stats = r, os.getpid(), {}, None, ReadStats()
         return self._reader
 
     # -- description ------------------------------------------------------------------------------
@@ -290,12 +293,15 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
             out = {name: alloc((n, *self.specs[name].row_shape), dtype=self._torch_dtype[name]) for name in self.arrays}
         views = {name: _np_view(out[name]) for name in self.arrays}
         hint = indices if isinstance(indices, PlannedBatch) else None
+        if hint is not None and hint.run != self._run:  # another pass: what the streams held is not for it
+            self._windows, self._run = {}, hint.run
         window = self._windows.setdefault(hint.stream, {}) if hint is not None else None
         S = self.shard_rows
         shard = rows // S
         direct: list[np.ndarray] = []
         if window is not None:  # remote stores start downloading the window's coming whole shards now
-            reader.prefetch([s for s in hint.hold if s not in window and hint.need.get(s) is None], self.arrays)
+            reader.prefetch([s for s in hint.hold if s not in window and self._window_rows(s, hint.need.get(s)) is None],
+                            self.arrays)
         for s in np.unique(shard).tolist():
             sel = np.flatnonzero(shard == s)
             if window is None or (s not in window and s not in hint.hold):
@@ -327,14 +333,19 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
     def _read_for_window(self, shard: int, need: Sequence[int] | None) -> tuple[np.ndarray | None, dict[str, np.ndarray]]:
         """One read of what a stream takes from ``shard``: the whole shard (one object per array),
         or, when it takes only part of it, just those rows (each of their chunks decoded once)."""
-        rows = None if need is None else np.unique(self.cache_rows_of(need))
-        if rows is None or rows.size == self._shard_len(shard):
+        rows = self._window_rows(shard, need)
+        if rows is None:
             self.stats.shards_whole += 1
             self.stats.bytes_decoded += self._decoded_whole(shard)
             return None, self.reader.read_shard(shard, self.arrays)
         self.stats.chunk_reads += 1
         self.stats.bytes_decoded += self._decoded_chunks(rows)
         return rows, self.reader.read_indices(rows, self.arrays)
+
+    def _window_rows(self, shard: int, need: Sequence[int] | None) -> np.ndarray | None:
+        """The cache rows of ``shard`` a window reads for ``need`` (sorted, unique); None: the whole shard."""
+        rows = None if need is None else np.unique(self.cache_rows_of(need))
+        return None if rows is None or rows.size == self._shard_len(shard) else rows
 
     def _window_nbytes(self, window: dict[int, tuple[np.ndarray | None, dict[str, np.ndarray]]]) -> int:
         return sum(a.nbytes for _, arrays in window.values() for a in arrays.values())

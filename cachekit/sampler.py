@@ -37,7 +37,9 @@ once (whole, or only those rows' chunks where a stream or rank boundary gives it
 and keeps it until its last batch; a shard used by one batch is read for that batch alone. A worker
 therefore holds about ``k + 1`` shards of the selected arrays, reads one new shard every
 ``shard_rows`` rows or so (no burst at a window boundary), and decodes each chunk about once per
-epoch. The hints only steer caching: the rows of a batch never depend on them.
+epoch. Each pass over a sampler numbers its batches with a new ``run``, so what a stream held in an
+earlier pass (one cut short, say) is never used again. The hints only steer caching: the rows of a
+batch never depend on them.
 
 Resume: ``state_dict(batches_consumed=k)`` records the cache fingerprint, the row selection and
 every setting above, plus (epoch, k); ``load_state_dict`` on a sampler built the same way makes its
@@ -49,6 +51,7 @@ number of batches, so one rank's state restores every rank.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -79,6 +82,7 @@ _MASK = (1 << 64) - 1
 _GOLDEN = 0x9E3779B97F4A7C15
 # Domain tags, so the shard permutation, the window shuffles and subsets never share a key stream.
 TAG_SHARDS, TAG_WINDOWS, TAG_SUBSET = 1, 2, 3
+_RUNS = itertools.count(1)  # passes over any sampler of this process (PlannedBatch.run; 0: none)
 
 
 # -- deterministic randomness ---------------------------------------------------------------------
@@ -143,18 +147,22 @@ class PlannedBatch(list):  # noqa: FURB189  (a list, so DataLoader and default f
     ``stream`` is the worker stream it belongs to; ``hold`` the shards that stream uses again after
     this batch (keep what was read of them); ``need`` maps each held shard whose first batch this is
     to every position the stream will take from it, so that one read covers them all (the whole
-    shard, or just those rows' chunks where the stream has only part of it). Plain lists of indices
-    work too: they just get no caching.
+    shard, or just those rows' chunks where the stream has only part of it). ``run`` names the pass
+    over the sampler that yielded it (unique within the process): what a stream held in another
+    pass, e.g. one abandoned mid-epoch, is never used for this one. Plain lists of indices work too:
+    they just get no caching.
     """
 
-    def __init__(self, positions: Sequence[int], stream: int, hold: frozenset[int], need: dict[int, list[int]] | None = None):
+    def __init__(self, positions: Sequence[int], stream: int, hold: frozenset[int], need: dict[int, list[int]] | None = None,
+                 run: int = 0):
         super().__init__(positions)
         self.stream = stream
         self.hold = hold
         self.need = need or {}
+        self.run = run
 
     def __reduce__(self) -> tuple[Any, ...]:
-        return (PlannedBatch, (list(self), self.stream, self.hold, self.need))
+        return (PlannedBatch, (list(self), self.stream, self.hold, self.need, self.run))
 
 
 @dataclass
@@ -174,10 +182,10 @@ class EpochPlan:
     dropped: int = 0
     """Rows no rank delivers this epoch (``drop_last``, ``drop_last_batch``), all ranks together."""
 
-    def batch(self, i: int) -> PlannedBatch:
-        """Batch ``i`` with its hints."""
+    def batch(self, i: int, run: int = 0) -> PlannedBatch:
+        """Batch ``i`` with its hints, for the pass ``run`` (see :class:`PlannedBatch`)."""
         return PlannedBatch(self.batches[i].tolist(), self.streams[i], self.holds[i],
-                            {s: p.tolist() for s, p in self.needs[i].items()})
+                            {s: p.tolist() for s, p in self.needs[i].items()}, run)
 
 
 def rows_per_rank(n: int, world_size: int, drop_last: bool) -> int:
@@ -363,8 +371,9 @@ class CacheSampler(Sampler[list[int]]):
     def __iter__(self) -> Iterator[PlannedBatch]:
         plan = self.plan()
         start, self._start = self._start, 0
+        run = next(_RUNS)
         for i in range(start, len(plan.batches)):
-            yield plan.batch(i)
+            yield plan.batch(i, run)
 
     # -- exact resume -----------------------------------------------------------------------------
 

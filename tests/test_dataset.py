@@ -265,6 +265,23 @@ def test_lent_batches_are_never_overwritten_while_referenced(cache):
     assert sorted(rows.tolist()) == list(range(203))
 
 
+def test_a_pass_cut_short_leaves_no_window_for_the_next(cache):
+    path, _ = cache
+    kw = dict(seed=1, num_workers=0, world_size=2, rank=0)  # a rank's edges take part of a shard
+    ds = CacheDataset(path)
+    loader = CacheLoader(ds, 8, **kw)
+    for epoch, k in [(3, 10), (0, 4), (1, 7)]:
+        loader.set_epoch(epoch)
+        it = iter(loader)
+        for _ in range(k):
+            next(it)
+        it.close()  # what the window held stays in the dataset (in-process reads)
+        ref = CacheLoader(CacheDataset(path), 8, **kw)
+        ref.set_epoch(epoch + 1)
+        loader.set_epoch(epoch + 1)
+        assert [digest(b) for b in loader] == [digest(b) for b in ref]
+
+
 def test_plain_dataloader_with_the_batch_sampler(cache):
     path, data = cache
     ds = CacheDataset(path)
