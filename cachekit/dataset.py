@@ -47,6 +47,11 @@ counts no tensor, view or numpy array referring to it any more. A slot is theref
 while anything can still read it. A trainer that keeps more than a couple of batches gets the
 further ones copied out (so workers never run out of slots), ``pin_memory=True`` copies into pinned
 memory, and a worker that finds no free slot returns ordinary shared-memory tensors.
+
+Workers. ``CacheLoader`` keeps its workers from epoch to epoch (``persistent_workers``), with their
+readers, keep-alive connections, receive buffers and slots. New processes would get all of it anew
+each epoch, in memory the kernel must first zero: over HTTP that doubled the workers' CPU per byte
+(docs/performance.md, "Remote client").
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -407,6 +413,9 @@ class _Slots:
     Worker side: :meth:`take` a slot the main process has given back (all are free at first).
     Main side: :meth:`lend` a filled slot to the trainer as views (no copy) and :meth:`reclaim` it
     once no tensor refers to it any more, or :meth:`copy_out` it and give it back at once.
+    Persistent workers keep their slots from pass to pass: the main process announces each pass
+    with the slots still lent (:meth:`new_run`), and at the pass's first batch a worker takes every
+    other slot as free again, those of batches torch discarded when the last pass was cut short too.
     """
 
     def __init__(self, dataset: CacheDataset, batch_size: int, workers: int, slots: int):
@@ -420,19 +429,41 @@ class _Slots:
         self.give_back = [w for _, w in pipes]  # written by the main process
         self.batch_size = batch_size
         self.lent: list[tuple[int, int]] = []   # main side: slots the trainer may still hold
-        self._free: set[int] | None = None      # worker side
+        self._free: set[int] = set()            # worker side: free slots
+        self._next: set[int] | None = None      # worker side: the free slots for the next pass
+        self._run: int | None = None            # worker side: the pass of the last batch
         self._pid: int | None = None
 
-    def take(self, worker: int, timeout: float) -> int | None:
-        """A free slot of ``worker`` (called in the worker), or None when none came back in time."""
+    def take(self, worker: int, timeout: float, run: int | None = None) -> int | None:
+        """A free slot of ``worker`` for a batch of pass ``run`` (called in the worker), or None when
+        none came back in time."""
         if self._pid != os.getpid():
-            self._free, self._pid = set(range(len(self.buffers[worker]))), os.getpid()
+            self._free, self._next, self._run, self._pid = set(range(len(self.buffers[worker]))), None, run, os.getpid()
         conn = self.freed[worker]
         while conn.poll(0):
-            self._free.add(conn.recv())
-        if not self._free and conn.poll(timeout):
-            self._free.add(conn.recv())
+            self._receive(worker, conn.recv())
+        if run != self._run:
+            self._run = run
+            if self._next is not None:
+                self._free, self._next = self._next, None
+        deadline = time.monotonic() + timeout
+        while not self._free and conn.poll(max(0.0, deadline - time.monotonic())):
+            self._receive(worker, conn.recv())
         return self._free.pop() if self._free else None
+
+    def _receive(self, worker: int, msg: int | tuple[int, ...]) -> None:
+        """A slot given back (int), or a new pass announced with the slots still lent (tuple)."""
+        if isinstance(msg, int):
+            self._free.add(msg)
+            if self._next is not None:
+                self._next.add(msg)
+        else:
+            self._next = set(range(len(self.buffers[worker]))) - set(msg)
+
+    def new_run(self) -> None:
+        """Announce a pass to persistent workers (main side, before it starts): see the class docstring."""
+        for w, conn in enumerate(self.give_back):
+            conn.send(tuple(s for ww, s in self.lent if ww == w))
 
     def lend(self, worker: int, slot: int, n: int) -> dict[str, torch.Tensor]:
         """The batch in a slot as views; the slot stays out until :meth:`reclaim` finds it unreferenced."""
@@ -484,6 +515,7 @@ class _LoaderView(Dataset[dict[str, torch.Tensor]]):
     def __init__(self, dataset: CacheDataset):
         self.dataset = dataset
         self.slots: _Slots | None = None
+        self._run: int | None = None  # worker side: the pass of the last batch
 
     def __len__(self) -> int:
         return len(self.dataset)
@@ -493,11 +525,14 @@ class _LoaderView(Dataset[dict[str, torch.Tensor]]):
 
     def __getitems__(self, indices: Sequence[int]) -> Any:
         info = get_worker_info()
+        run = getattr(indices, "run", None)
+        if info is not None and run != self._run:  # a persistent worker's next pass: its stats start over
+            self._run, self.dataset.stats = run, ReadStats()
         slots = self.slots
         if slots is None or info is None or len(indices) > slots.batch_size:
             return self.dataset.__getitems__(indices)
         n = len(indices)
-        slot = slots.take(info.id, timeout=0.25)
+        slot = slots.take(info.id, timeout=0.25, run=run)
         if slot is None:
             return _Delivery(info.id, None, n, self.dataset.fetch(indices), copy.copy(self.dataset.stats))
         buf = slots.buffers[info.id][slot]
@@ -512,11 +547,12 @@ class CacheLoader(DataLoader):
     ``state_dict()`` records the batches delivered so far in the current epoch; a loader built the
     same way (same cache, arguments and world size, in any process) and given ``load_state_dict``
     yields exactly the remaining batches of that epoch, bit for bit. Other keyword arguments go to
-    ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ``persistent_workers``, ...). With workers,
-    the default collate and non-persistent workers, batches travel through ``slots`` reused
-    shared-memory buffers per worker (default ``prefetch_factor + 3``; ``slots=0``: torch's usual
-    transport); see the module docstring. ``loader.dataset`` is a thin view whose ``.dataset`` is
-    yours (also at ``loader.cache_dataset``).
+    ``DataLoader`` (``pin_memory``, ``prefetch_factor``, ...). Workers are persistent by default
+    (``persistent_workers=False`` starts new ones every epoch): they keep their readers, connections
+    and receive buffers from epoch to epoch. With workers and the default collate, batches travel
+    through ``slots`` reused shared-memory buffers per worker (default ``prefetch_factor + 3``;
+    ``slots=0``: torch's usual transport); see the module docstring. ``loader.dataset`` is a thin
+    view whose ``.dataset`` is yours (also at ``loader.cache_dataset``).
     """
 
     def __init__(
@@ -527,12 +563,13 @@ class CacheLoader(DataLoader):
         sampler = CacheSampler(dataset, batch_size, seed=seed, shuffle=shuffle, window_shards=window_shards,
                                num_workers=num_workers, world_size=world_size, rank=rank, drop_last=drop_last,
                                drop_last_batch=drop_last_batch)
-        self._use_slots = (num_workers > 0 and not kwargs.get("persistent_workers") and kwargs.get("collate_fn") in (None, collate)
-                           and slots != 0)
+        self._use_slots = num_workers > 0 and kwargs.get("collate_fn") in (None, collate) and slots != 0
         self._pin = bool(kwargs.pop("pin_memory", False)) if self._use_slots else False
         self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
         kwargs.setdefault("collate_fn", collate)
+        kwargs.setdefault("persistent_workers", num_workers > 0)
         super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
+        self._slots: _Slots | None = None  # kept from pass to pass with persistent workers
         self.cache_dataset = dataset
         self._delivered = 0
         self._iter_epoch: int | None = None
@@ -552,7 +589,13 @@ class CacheLoader(DataLoader):
         view: _LoaderView = self.dataset  # type: ignore[assignment]
         self._iter_epoch, self._delivered = s.epoch, s.resume_offset
         self._worker_stats = {}
-        slots = view.slots = _Slots(self.cache_dataset, s.batch_size, self.num_workers, self._n_slots) if self._use_slots else None
+        slots = self._slots
+        if slots is None and self._use_slots:
+            slots = _Slots(self.cache_dataset, s.batch_size, self.num_workers, self._n_slots)
+        if slots is not None and self.persistent_workers:
+            self._slots = slots
+            slots.new_run()  # (before the workers see the pass's first batch)
+        view.slots = slots
         lend = slots is not None and _storage_refs is not None and not self._pin
         it = super().__iter__()
         try:

@@ -229,15 +229,15 @@ def test_loader_two_ranks_two_workers_every_row_once_bitwise(cache):
     assert counts.min() == 1 and counts.sum() == 204  # 203 rows, one repeated to fill rank 1
 
 
-def test_loader_without_slots_and_with_persistent_workers_agree(cache):
+def test_loader_without_slots_and_with_new_workers_each_epoch_agree(cache):
     path, _ = cache
     ds = CacheDataset(path, arrays=["index/row", "teacher/hidden"])
     ref = [digest(b) for b in CacheLoader(ds, 16, seed=2, num_workers=2)]
     assert [digest(b) for b in CacheLoader(ds, 16, seed=2, num_workers=2, slots=0)] == ref
-    persistent = CacheLoader(ds, 16, seed=2, num_workers=2, persistent_workers=True)
-    assert [digest(b) for b in persistent] == ref
-    persistent.set_epoch(1)
-    assert [digest(b) for b in persistent] != ref
+    fresh = CacheLoader(ds, 16, seed=2, num_workers=2, persistent_workers=False)
+    assert not fresh.persistent_workers and [digest(b) for b in fresh] == ref
+    fresh.set_epoch(1)
+    assert [digest(b) for b in fresh] != ref
     # the order is made for the number of workers (one stream of shards each): in-process reads of
     # the same plan give the same batches
     sampler = CacheSampler(ds, 16, seed=2, num_workers=2)
@@ -263,6 +263,38 @@ def test_lent_batches_are_never_overwritten_while_referenced(cache):
         assert np.array_equal(image, source_bits(data, "inputs/image", rows[:2]))
     rows = np.concatenate([rows_of(b) for b in held] + [v[0] for v in views])
     assert sorted(rows.tolist()) == list(range(203))
+
+
+def test_persistent_workers_keep_their_slots_across_epochs_even_one_cut_short(cache):
+    path, data = cache
+    ds = CacheDataset(path)
+    kw = dict(seed=5, num_workers=2, slots=4)
+    loader = CacheLoader(ds, 8, **kw)
+    assert loader.persistent_workers  # the default with workers
+    it = iter(loader)
+    kept = [next(it) for _ in range(3)][-1]  # the trainer still holds a lent batch from the cut epoch
+    kept_rows = rows_of(kept).copy()
+    it.close()  # epoch 0 cut short: torch discards the batches the workers had prefetched, slots and all
+    pids = [w.pid for w in loader._iterator._workers]
+    slot_of = {st.data_ptr(): (w, s) for w, sts in enumerate(loader._slots.storages) for s, st in enumerate(sts)}
+    for epoch in (1, 2):
+        ref = CacheLoader(CacheDataset(path), 8, persistent_workers=False, **kw)
+        ref.set_epoch(epoch)
+        want = [digest(b) for b in ref]
+        loader.set_epoch(epoch)
+        got, used, prev = [], [], None
+        for b in loader:  # a trainer that holds the batch before, too
+            got.append(digest(b))
+            used.append(slot_of.get(b["teacher/hidden"].untyped_storage().data_ptr()))
+            prev = b  # noqa: F841
+        assert got == want
+        # every batch lent from a slot, and each worker cycles through several: a slot torch
+        # discarded with the cut epoch's batches is free again (else a worker has one, and waits)
+        assert None not in used and all(len({s for w_, s in used if w_ == w}) >= 2 for w in (0, 1)), used
+        assert [w.pid for w in loader._iterator._workers] == pids
+        assert loader.read_stats().rows_delivered == 203  # this epoch's counts, not the workers' lifetime
+    check_batch(kept, data)  # never overwritten while held
+    assert np.array_equal(rows_of(kept), kept_rows)
 
 
 def test_a_pass_cut_short_leaves_no_window_for_the_next(cache):
