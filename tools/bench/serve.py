@@ -21,6 +21,12 @@ What it measures
     Every pass checks the byte count; one pass per server is also checked against the file's
     xxh3-128 (and cachekit's ``X-Cachekit-Digest``), so no server is timed sending the wrong bytes.
 
+    cachekit's client (``--clients``, default ``curl,cachekit``): ``CacheReader(URL).read_shard`` over
+    every shard, every row checked against its digest (and, from cachekit serve, every object against
+    ``X-Cachekit-Digest``; nginx sends none), with 1 or 4 shard fetches in flight for 1 and 4
+    streams; a new reader per pass, so every pass downloads everything. GB/s counts verified row
+    bytes delivered; client CPU is this process's.
+
     Small requests (``--requests``, default 3000): one curl process makes that many 4 KiB range
     requests (``Range: bytes=0-4095``, the shape of a Zarr client reading chunk indices and small
     chunks) over ``--parallel`` (default 8) concurrent keep-alive connections (``curl -Z``). Each
@@ -262,12 +268,32 @@ def check_bytes(server: Server, root: Path, key: str) -> None:
         raise RuntimeError(f"{server.name}: X-Cachekit-Digest {header} does not match the object ({want})")
 
 
+def client_pass(base: str, shard_keys: list[str], streams: int) -> tuple[int, float, float]:
+    """cachekit's remote reader over every shard, every row verified, ``streams`` shard fetches in
+    flight: (row bytes delivered, wall seconds, client CPU seconds). A new reader per pass, so every
+    pass downloads every object (no in-memory or disk cache hits)."""
+    from cachekit.reader import CacheReader
+
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    r = CacheReader(base.rstrip("/"), storage_options={"parallel": streams})
+    shards = list(range(r.num_shards))
+    if len(shards) != len(shard_keys):
+        raise RuntimeError(f"the reader sees {len(shards)} shards, the cache has {len(shard_keys)}")
+    total = 0
+    for s in shards:
+        r.prefetch(shards[s + 1:s + max(streams, 2)])
+        total += sum(x.nbytes for x in r.read_shard(s).values())
+    r._store.close()  # its keep-alive connections and fetch threads
+    return total, time.perf_counter() - t0, time.process_time() - cpu0
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rows", type=int, default=2048, help="rows of the cache (default 2048: ~0.94 GB)")
     p.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256: ~117 MB objects)")
     p.add_argument("--repeats", type=int, default=5, help="timed passes per configuration (default 5)")
-    p.add_argument("--streams", default="1,4", help="concurrent curl streams to test (default 1,4; 0: no shard transfers)")
+    p.add_argument("--streams", default="1,4", help="concurrent streams to test (default 1,4; 0: no shard transfers)")
+    p.add_argument("--clients", default="curl,cachekit", help="shard clients: curl, cachekit (the remote reader; default both)")
     p.add_argument("--requests", type=int, default=3000, help="4 KiB range requests per small-request pass (default 3000; 0: none)")
     p.add_argument("--parallel", type=int, default=8, help="concurrent connections of the small-request pass (default 8)")
     p.add_argument("--only", help="comma-separated servers: nginx-1, nginx-auto, cachekit-1, cachekit-2, cachekit-4 "
@@ -281,16 +307,33 @@ def main() -> None:
     root.mkdir(parents=True, exist_ok=True)
     keys = make_cache(root, a.rows, a.shard_rows)
     nbytes = sum((root / CACHE / k).stat().st_size for k in keys)
+    row_bytes = a.rows * int(np.prod(ROW_SHAPE)) * 2
     streams = [int(s) for s in a.streams.split(",") if int(s) > 0]
+    client_names = [c for c in a.clients.split(",") if c]
+    if bad := [c for c in client_names if c not in ("curl", "cachekit")]:
+        sys.exit(f"unknown client(s) {bad}: choose from curl, cachekit")
     names = a.only.split(",") if a.only else ["nginx-1", "nginx-auto", "cachekit-1", "cachekit-2", "cachekit-4"]
     if any(n.startswith("nginx") for n in names) and ensure_nginx() is None:
         sys.exit("nginx not found and not installable here: apt-get install -y nginx (or pass --only cachekit-1,cachekit-4)")
     print(f"{len(keys)} shard objects, {nbytes / 1e9:.2f} GB per stream per pass; {os.cpu_count()} cores; "
           f"{a.repeats} timed passes each", flush=True)
 
+    def one(s: Server, client: str, k: int) -> tuple[int, float, float]:
+        """(bytes, seconds, client CPU seconds or nan) of one pass."""
+        if client == "curl":
+            total, secs = curl_pass(s.base, keys, k)
+            if total != nbytes * k:
+                raise RuntimeError(f"{s.name}: received {total} bytes, expected {nbytes * k}")
+            return total, secs, float("nan")
+        total, secs, cpu = client_pass(s.base, keys, k)
+        if total != row_bytes:
+            raise RuntimeError(f"{s.name}: the reader delivered {total} row bytes, expected {row_bytes}")
+        return total, secs, cpu
+
     servers: list[Server] = []
-    results: dict[tuple[str, int], list[float]] = {}
-    cpu_per_gb: dict[tuple[str, int], list[float]] = {}
+    results: dict[tuple[str, str, int], list[float]] = {}
+    server_cpu: dict[tuple[str, str, int], list[float]] = {}
+    client_cpu: dict[tuple[str, str, int], list[float]] = {}
     rates: dict[str, list[float]] = {}
     try:
         for n in names:
@@ -298,20 +341,21 @@ def main() -> None:
             servers.append(start_nginx(root, work, w) if kind == "nginx" else start_cachekit(root, int(w)))
         for s in servers:
             check_bytes(s, root, keys[0])
-            for k in streams:
-                curl_pass(s.base, keys, k)  # warm-up: page cache, digests, connections
+            for c in client_names:
+                for k in streams:
+                    one(s, c, k)  # warm-up: page cache, digests, connections
             if a.requests:
                 curl_requests(s.base, keys, min(a.requests, 500), a.parallel, work)
         for _ in range(a.repeats):
-            for k in streams:
-                for s in servers:
-                    cpu0 = tree_cpu_seconds(s.proc.pid)
-                    total, secs = curl_pass(s.base, keys, k)
-                    cpu = tree_cpu_seconds(s.proc.pid) - cpu0
-                    if total != nbytes * k:
-                        raise RuntimeError(f"{s.name}: received {total} bytes, expected {nbytes * k}")
-                    results.setdefault((s.name, k), []).append(total / secs / 1e9)
-                    cpu_per_gb.setdefault((s.name, k), []).append(cpu / (total / 1e9))
+            for c in client_names:
+                for k in streams:
+                    for s in servers:
+                        cpu0 = tree_cpu_seconds(s.proc.pid)
+                        total, secs, ccpu = one(s, c, k)
+                        cpu = tree_cpu_seconds(s.proc.pid) - cpu0
+                        results.setdefault((s.name, c, k), []).append(total / secs / 1e9)
+                        server_cpu.setdefault((s.name, c, k), []).append(cpu / (total / 1e9))
+                        client_cpu.setdefault((s.name, c, k), []).append(ccpu / (total / 1e9))
             for s in servers if a.requests else []:
                 ok, secs = curl_requests(s.base, keys, a.requests, a.parallel, work)
                 if ok != a.requests:
@@ -323,23 +367,27 @@ def main() -> None:
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)
 
+    def ratio(x: float, ref: dict[str, float], n: str) -> str:
+        return f"{x / ref[n]:.2f}x" if n in ref else "-"
+
     print()
     print(f"load average during the run: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores")
+    print("GB/s: bytes received (curl) or verified row bytes delivered (cachekit) per second")
     if streams:
-        print("| server | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs nginx-auto | server CPU s/GB |")
-        print("|---|---|---|---|---|---|---|---|")
-    for k in streams:
-        med_ref = {n: statistics.median(results[(n, k)]) for n in ("nginx-1", "nginx-auto") if (n, k) in results}
-        best_ref = {n: max(results[(n, k)]) for n in ("nginx-1", "nginx-auto") if (n, k) in results}
-        for s in servers:
-            vals = results[(s.name, k)]
-            med, best = statistics.median(vals), max(vals)
-
-            def ratio(x: float, ref: dict[str, float], n: str) -> str:
-                return f"{x / ref[n]:.2f}x" if n in ref else "-"
-
-            print(f"| {s.name} | {k} | {med:.2f} | {best:.2f} | {ratio(med, med_ref, 'nginx-1')} | {ratio(best, best_ref, 'nginx-1')} "
-                  f"| {ratio(best, best_ref, 'nginx-auto')} | {statistics.median(cpu_per_gb[(s.name, k)]):.2f} |")
+        print("| server | client | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs nginx-auto "
+              "| server CPU s/GB | client CPU s/GB |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+    for c in client_names:
+        for k in streams:
+            med_ref = {n: statistics.median(results[(n, c, k)]) for n in ("nginx-1", "nginx-auto") if (n, c, k) in results}
+            best_ref = {n: max(results[(n, c, k)]) for n in ("nginx-1", "nginx-auto") if (n, c, k) in results}
+            for s in servers:
+                key = (s.name, c, k)
+                med, best = statistics.median(results[key]), max(results[key])
+                ccpu = statistics.median(client_cpu[key])
+                print(f"| {s.name} | {c} | {k} | {med:.2f} | {best:.2f} | {ratio(med, med_ref, 'nginx-1')} "
+                      f"| {ratio(best, best_ref, 'nginx-1')} | {ratio(best, best_ref, 'nginx-auto')} "
+                      f"| {statistics.median(server_cpu[key]):.2f} | {'-' if ccpu != ccpu else f'{ccpu:.2f}'} |")
     if rates:
         print()
         print(f"small requests: {a.requests} x 4 KiB ranges over {a.parallel} connections per pass")
