@@ -15,8 +15,12 @@ What it measures
                            by http.client ``readinto``, each checked against ``X-Cachekit-Digest``,
                            every row against its digest (verify=True)
       loader               ``CacheLoader(CacheDataset(url), 32, num_workers=2)``: the Dataset path
-                           (shuffled windows, tensors in shared memory), every row verified
-      loader-local         the same loader on the server's own files (page cache), for reference
+                           (shuffled windows, tensors in shared memory), every row verified; one
+                           loader for all passes, one epoch a pass (``set_epoch``), as a trainer runs
+                           it: its persistent workers keep their buffers from epoch to epoch
+      loader-fresh         a new loader every pass, with ``persistent_workers=False``: new worker
+                           processes each epoch, what a first epoch costs
+      loader-local         the same loader as ``loader`` on the server's own files (page cache)
       local                ``CacheReader(path).read_shard`` on the server's own files (page cache)
 
     "1" and "4" are shard fetches in flight: threads for httpx/fsspec (each a quarter of the
@@ -24,7 +28,8 @@ What it measures
     two shards announced (``CacheReader.prefetch``). Each configuration gets a warm-up pass, then
     ``--repeats`` timed passes, interleaved round-robin so that outside load hits all alike; the
     table shows the median and best GB/s, the ratio of each to the 1 GB/s target, and the CPU
-    seconds per GB of the client (this process and its DataLoader workers) and of the server.
+    seconds per GB of the client (this process and its DataLoader workers, live or joined) and of
+    the server.
 
 How to run
     /work/main/.venv/bin/python tools/bench/remote.py                 # 512 rows (~0.4 GB), ~2 min
@@ -37,6 +42,7 @@ How to run
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import socket
@@ -63,10 +69,19 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def client_cpu() -> float:
-    """CPU seconds of this process and of its finished children (the DataLoader workers it joined)."""
+def client_cpu(server: psutil.Process) -> float:
+    """CPU seconds of this process, of its finished children (DataLoader workers it joined) and of its
+    live children outside ``server``'s process tree (persistent DataLoader workers)."""
     t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    skip = {server.pid}
+    with contextlib.suppress(psutil.Error):
+        skip |= {p.pid for p in server.children(recursive=True)}
+    live = 0.0
+    for child in psutil.Process().children(recursive=True):
+        if child.pid not in skip:
+            with contextlib.suppress(psutil.Error):  # (one that ended meanwhile is counted when joined)
+                live += sum(child.cpu_times()[:2])
+    return t.user + t.system + t.children_user + t.children_system + live
 
 
 def in_threads(n: int, shards: list[int], fn: Callable[[list[int]], int]) -> int:
@@ -127,8 +142,16 @@ def clients(url: str, path: str, a: argparse.Namespace) -> dict[str, Callable[[]
         r._store.close()
         return total
 
-    def loader_pass(location: str) -> int:
-        ld = CacheLoader(CacheDataset(location), 32, seed=0, num_workers=2)
+    loaders: dict[str, CacheLoader] = {}
+
+    def loader_pass(location: str, fresh: bool = False) -> int:
+        if fresh:  # new worker processes every pass
+            ld = CacheLoader(CacheDataset(location), 32, seed=0, num_workers=2, persistent_workers=False)
+        else:  # one loader, the next epoch every pass
+            if location not in loaders:
+                loaders[location] = CacheLoader(CacheDataset(location), 32, seed=0, num_workers=2)
+            ld = loaders[location]
+            ld.set_epoch(ld.cache_sampler.epoch + 1)
         return sum(sum(t.nbytes for t in b.values()) for b in ld)
 
     def local_pass() -> int:
@@ -139,7 +162,8 @@ def clients(url: str, path: str, a: argparse.Namespace) -> dict[str, Callable[[]
         "httpx-1": lambda: httpx_pass(1), "httpx-4": lambda: httpx_pass(4),
         "fsspec-1": lambda: fsspec_pass(1), "fsspec-4": lambda: fsspec_pass(4),
         "remote-1": lambda: remote_pass(1, 1), "remote-4": lambda: remote_pass(4, 2),
-        "loader-2w": lambda: loader_pass(url), "loader-local-2w": lambda: loader_pass(path), "local": local_pass,
+        "loader-2w": lambda: loader_pass(url), "loader-fresh-2w": lambda: loader_pass(url, fresh=True),
+        "loader-local-2w": lambda: loader_pass(path), "local": local_pass,
     }
     only = [x for x in a.only.split(",") if x]
     return {k: v for k, v in every.items() if not only or k in only}
@@ -151,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shard-rows", type=int, default=64, help="rows per shard (default 64: ~29 MB hidden objects)")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes per client after one warm-up pass")
     ap.add_argument("--only", default="", help="comma list of clients (httpx-1,httpx-4,fsspec-1,fsspec-4,remote-1,"
-                                               "remote-4,loader-2w,loader-local-2w,local)")
+                                               "remote-4,loader-2w,loader-fresh-2w,loader-local-2w,local)")
     ap.add_argument("--workdir", default="/tmp/cachekit-bench-remote")
     ap.add_argument("--keep", action="store_true", help="keep the cache for the next run")
     a = ap.parse_args(argv)
@@ -182,10 +206,10 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, list[tuple[float, float, float]]] = {k: [] for k in runs}
         for rnd in range(a.repeats + 1):
             for name, fn in runs.items():
-                c0, s0, t0 = client_cpu(), srv.cpu_times(), time.perf_counter()
+                c0, s0, t0 = client_cpu(srv), srv.cpu_times(), time.perf_counter()
                 nbytes = fn()
                 dt = time.perf_counter() - t0
-                c1, s1 = client_cpu(), srv.cpu_times()
+                c1, s1 = client_cpu(srv), srv.cpu_times()
                 if rnd:  # round 0 warms the page cache and the server's digests
                     gb = nbytes / 1e9
                     results[name].append((gb / dt, (c1 - c0) / gb, (s1.user + s1.system - s0.user - s0.system) / gb))
