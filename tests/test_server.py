@@ -972,6 +972,22 @@ def _answered_by(workers: list[psutil.Process], conn: http.client.HTTPConnection
     raise AssertionError(f"no worker holds the connection from port {client_port}")
 
 
+@contextlib.contextmanager
+def _only(workers: list[psutil.Process], keep: int) -> Iterator[None]:
+    """Every worker but ``keep`` stopped (SIGSTOP) for the block, so that ``keep`` accepts every new
+    connection: which worker the kernel hands a connection to is otherwise its choice, and on a
+    loaded machine one worker can win them all. Blocks stay short: uvicorn's supervisor restarts a
+    worker that misses its 5 s health check."""
+    others = [w for w in workers if w.pid != keep]
+    for w in others:
+        w.suspend()
+    try:
+        yield
+    finally:
+        for w in others:
+            w.resume()
+
+
 @pytest.mark.parametrize("given_dir", [False, True], ids=["private-dir", "given-dir"])
 def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: bool) -> None:
     """`cachekit serve --workers 2`: every scrape, whichever worker answers it, reports exactly the
@@ -994,27 +1010,25 @@ def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: b
         else:
             assert Path(directory).name.startswith("cachekit-metrics-") and Path(directory).stat().st_mode & 0o777 == 0o700
 
-        # An exact number of requests over new connections, until each worker has served several.
+        # An exact number of requests over new connections, a different number served by each worker.
         found, missing, listed, body = 0, 0, 0, 0
-        connections: Counter[int] = Counter()
-        for i in range(200):
-            if len(connections) == 2 and min(connections.values()) >= 3:
-                break
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-            try:
-                for _ in range(1 + i % 3):
-                    status, data = _get(conn, f"{obj}/zarr.json")
-                    assert status == 200
-                    found, body = found + 1, body + len(data)
-                    status, data = _get(conn, f"{obj}/missing")
-                    assert status == 404
-                    missing, body = missing + 1, body + len(data)
-                assert _get(conn, "/v1/caches")[0] == 200
-                listed += 1
-                connections[_answered_by(workers, conn, port)] += 1
-            finally:
-                conn.close()
-        assert set(connections) == {w.pid for w in workers}, connections
+        for n, worker in enumerate(workers):
+            with _only(workers, worker.pid):
+                for i in range(3 + 2 * n):
+                    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+                    try:
+                        for _ in range(1 + i % 3):
+                            status, data = _get(conn, f"{obj}/zarr.json")
+                            assert status == 200
+                            found, body = found + 1, body + len(data)
+                            status, data = _get(conn, f"{obj}/missing")
+                            assert status == 404
+                            missing, body = missing + 1, body + len(data)
+                        assert _get(conn, "/v1/caches")[0] == 200
+                        listed += 1
+                        assert _answered_by(workers, conn, port) == worker.pid
+                    finally:
+                        conn.close()
         want = {f'cachekit_http_requests_total{{endpoint="{ep}",method="GET",status="200"}}': found,
                 f'cachekit_http_requests_total{{endpoint="{ep}",method="GET",status="404"}}': missing,
                 f'cachekit_http_errors_total{{endpoint="{ep}",status="404"}}': missing,
@@ -1026,22 +1040,19 @@ def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: b
                 'cachekit_caches{status="complete"}': 1}
 
         def scrape_every_worker() -> None:
-            """Scrapes over new connections until each worker answered twice; every one has the totals."""
-            answered: Counter[int] = Counter()
-            for _ in range(200):
-                if len(answered) == 2 and min(answered.values()) >= 2:
-                    break
-                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-                try:
-                    status, text = _get(conn, "/metrics")
-                    pid = _answered_by(workers, conn, port)
-                finally:
-                    conn.close()
-                assert status == 200
-                got = _parse_metrics(text.decode())
-                assert {k: got.get(k) for k in want} == want, pid
-                answered[pid] += 1
-            assert set(answered) == {w.pid for w in workers}, answered
+            """Two scrapes answered by each worker, over new connections: every one has the totals."""
+            for worker in workers:
+                with _only(workers, worker.pid):
+                    for _ in range(2):
+                        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+                        try:
+                            status, text = _get(conn, "/metrics")
+                            assert _answered_by(workers, conn, port) == worker.pid
+                        finally:
+                            conn.close()
+                        assert status == 200
+                        got = _parse_metrics(text.decode())
+                        assert {k: got.get(k) for k in want} == want, worker.pid
 
         scrape_every_worker()
 
@@ -1051,6 +1062,7 @@ def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: b
         conn.request("GET", f"{obj}/teacher/hidden/c/0/0/0")
         conn.getresponse().read(1024)
         victim = _answered_by(workers, conn, port)
+        survivor = next(w.pid for w in workers if w.pid != victim)
         psutil.Process(victim).kill()
         conn.close()
         deadline = time.monotonic() + 90
@@ -1061,13 +1073,13 @@ def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: b
                 workers = _workers(proc)
             except (AssertionError, psutil.Error):
                 continue  # the dead worker not reaped yet, or the new one still starting
-            fresh = {w.pid for w in workers} - {victim}
-            if len(fresh) < 2:
+            fresh = [w.pid for w in workers if w.pid not in (victim, survivor)]
+            if len(fresh) != 1:
                 continue
-            with contextlib.suppress(OSError, AssertionError, psutil.Error):
-                probe = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+            with contextlib.suppress(OSError, AssertionError, psutil.Error), _only(workers, fresh[0]):
+                probe = http.client.HTTPConnection("127.0.0.1", port, timeout=1)
                 try:
-                    if _get(probe, "/healthz")[0] == 200 and _answered_by(workers, probe, port) not in connections:
+                    if _get(probe, "/healthz")[0] == 200 and _answered_by(workers, probe, port) == fresh[0]:
                         break  # the replacement serves: its startup has run
                 finally:
                     probe.close()

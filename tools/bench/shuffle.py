@@ -95,7 +95,10 @@ def ck_maker(path: str, a: argparse.Namespace) -> Maker:
     from cachekit.dataset import CacheDataset, CacheLoader
 
     ds = CacheDataset(path)
-    loader = CacheLoader(ds, a.batch_size, seed=a.seed, window_shards=a.window_shards, num_workers=a.workers)
+    # New workers every epoch, as for the peers: each epoch's time and CPU include worker start-up
+    # (CacheLoader's default keeps its workers from epoch to epoch).
+    loader = CacheLoader(ds, a.batch_size, seed=a.seed, window_shards=a.window_shards, num_workers=a.workers,
+                         persistent_workers=False)
 
     def make(e: int) -> tuple[Batches, Callable[[], None]]:
         loader.set_epoch(e)
