@@ -35,9 +35,10 @@ import zarr
 from zarr.abc.store import OffsetByteRequest, RangeByteRequest, SuffixByteRequest
 
 from cachekit.dataset import CacheDataset, CacheLoader
+from cachekit.diskcache import DiskCache
 from cachekit.errors import CacheNotFoundError, ChecksumError, ConfigError, IncompleteCacheError, RemoteError
 from cachekit.reader import CacheReader
-from cachekit.remote import DiskCache, RemoteOptions, RemoteStore, _Buffers, _range_header, _slice
+from cachekit.remote import RemoteOptions, RemoteStore, _Buffers, _range_header, _slice
 from cachekit.server import ServerConfig, create_app
 from cachekit.store import open_store, shard_key
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import ssl
+import time
 from pathlib import Path
 
 import httpx
@@ -85,5 +86,7 @@ def test_untrusted_certificate_is_a_clear_error(tls_root: tuple[Path, Path, Path
     other, _ = self_signed(tmp_path)  # trust some other certificate, not the server's
     monkeypatch.setenv("SSL_CERT_FILE", str(other))
     with live_server(ServerConfig(root=root, port=0), ssl_certfile=str(cert), ssl_keyfile=str(key)) as base:
-        with pytest.raises(RemoteError, match="certificate"):
-            CacheReader(f"{base}/v1/caches/good.zarr/objects", storage_options={"retries": 1, "backoff": 0})
+        t0 = time.monotonic()
+        with pytest.raises(RemoteError, match="TLS certificate is not trusted .*SSL_CERT_FILE") as err:
+            CacheReader(f"{base}/v1/caches/good.zarr/objects", storage_options={"retries": 8, "backoff": 2})
+        assert getattr(err.value, "attempts", None) == 1 and time.monotonic() - t0 < 2  # not retried
