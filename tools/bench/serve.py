@@ -24,8 +24,10 @@ What it measures
     cachekit's client (``--clients``, default ``curl,cachekit``): ``CacheReader(URL).read_shard`` over
     every shard, every row checked against its digest (and, from cachekit serve, every object against
     ``X-Cachekit-Digest``; nginx sends none), with 1 or 4 shard fetches in flight for 1 and 4
-    streams; a new reader per pass, so every pass downloads everything. GB/s counts verified row
-    bytes delivered; client CPU is this process's.
+    streams; one reader per server and stream count, kept across passes as a trainer keeps it (its
+    receive buffers reused), and every pass checked to download every shard object again. GB/s
+    counts verified row bytes delivered; client CPU is this process's. Passes rotate the order of
+    the servers from round to round.
 
     Small requests (``--requests``, default 3000): one curl process makes that many 4 KiB range
     requests (``Range: bytes=0-4095``, the shape of a Zarr client reading chunk indices and small
@@ -62,6 +64,7 @@ import time
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import ml_dtypes
 import numpy as np
@@ -268,23 +271,16 @@ def check_bytes(server: Server, root: Path, key: str) -> None:
         raise RuntimeError(f"{server.name}: X-Cachekit-Digest {header} does not match the object ({want})")
 
 
-def client_pass(base: str, shard_keys: list[str], streams: int) -> tuple[int, float, float]:
-    """cachekit's remote reader over every shard, every row verified, ``streams`` shard fetches in
-    flight: (row bytes delivered, wall seconds, client CPU seconds). A new reader per pass, so every
-    pass downloads every object (no in-memory or disk cache hits)."""
-    from cachekit.reader import CacheReader
-
-    cpu0, t0 = time.process_time(), time.perf_counter()
-    r = CacheReader(base.rstrip("/"), storage_options={"parallel": streams})
-    shards = list(range(r.num_shards))
-    if len(shards) != len(shard_keys):
-        raise RuntimeError(f"the reader sees {len(shards)} shards, the cache has {len(shard_keys)}")
+def client_pass(reader: Any, streams: int) -> tuple[int, int, float, float]:
+    """``reader`` (cachekit's remote reader, ``streams`` fetches in flight) over every shard, every
+    row verified: (row bytes delivered, bytes downloaded, wall seconds, client CPU seconds)."""
+    cpu0, t0, got0 = time.process_time(), time.perf_counter(), reader._store.stats.bytes
+    shards = list(range(reader.num_shards))
     total = 0
     for s in shards:
-        r.prefetch(shards[s + 1:s + max(streams, 2)])
-        total += sum(x.nbytes for x in r.read_shard(s).values())
-    r._store.close()  # its keep-alive connections and fetch threads
-    return total, time.perf_counter() - t0, time.process_time() - cpu0
+        reader.prefetch(shards[s + 1:s + max(streams, 2)])
+        total += sum(x.nbytes for x in reader.read_shard(s).values())
+    return total, reader._store.stats.bytes - got0, time.perf_counter() - t0, time.process_time() - cpu0
 
 
 def main() -> None:
@@ -318,6 +314,8 @@ def main() -> None:
     print(f"{len(keys)} shard objects, {nbytes / 1e9:.2f} GB per stream per pass; {os.cpu_count()} cores; "
           f"{a.repeats} timed passes each", flush=True)
 
+    readers: dict[tuple[str, int], Any] = {}  # one per server and streams: a trainer keeps its reader
+
     def one(s: Server, client: str, k: int) -> tuple[int, float, float]:
         """(bytes, seconds, client CPU seconds or nan) of one pass."""
         if client == "curl":
@@ -325,9 +323,14 @@ def main() -> None:
             if total != nbytes * k:
                 raise RuntimeError(f"{s.name}: received {total} bytes, expected {nbytes * k}")
             return total, secs, float("nan")
-        total, secs, cpu = client_pass(s.base, keys, k)
-        if total != row_bytes:
-            raise RuntimeError(f"{s.name}: the reader delivered {total} row bytes, expected {row_bytes}")
+        if (s.name, k) not in readers:
+            from cachekit.reader import CacheReader
+
+            readers[s.name, k] = CacheReader(s.base.rstrip("/"), storage_options={"parallel": k})
+        total, downloaded, secs, cpu = client_pass(readers[s.name, k], k)
+        if total != row_bytes or downloaded < nbytes:  # every shard object downloaded again, none from memory
+            raise RuntimeError(f"{s.name}: the reader delivered {total} row bytes (expected {row_bytes}) and "
+                               f"downloaded {downloaded} (at least {nbytes})")
         return total, secs, cpu
 
     servers: list[Server] = []
@@ -346,22 +349,25 @@ def main() -> None:
                     one(s, c, k)  # warm-up: page cache, digests, connections
             if a.requests:
                 curl_requests(s.base, keys, min(a.requests, 500), a.parallel, work)
-        for _ in range(a.repeats):
+        for r in range(a.repeats):
+            order = servers[r % len(servers):] + servers[:r % len(servers)]  # no server always first
             for c in client_names:
                 for k in streams:
-                    for s in servers:
+                    for s in order:
                         cpu0 = tree_cpu_seconds(s.proc.pid)
                         total, secs, ccpu = one(s, c, k)
                         cpu = tree_cpu_seconds(s.proc.pid) - cpu0
                         results.setdefault((s.name, c, k), []).append(total / secs / 1e9)
                         server_cpu.setdefault((s.name, c, k), []).append(cpu / (total / 1e9))
                         client_cpu.setdefault((s.name, c, k), []).append(ccpu / (total / 1e9))
-            for s in servers if a.requests else []:
+            for s in order if a.requests else []:
                 ok, secs = curl_requests(s.base, keys, a.requests, a.parallel, work)
                 if ok != a.requests:
                     raise RuntimeError(f"{s.name}: {a.requests - ok} of {a.requests} small requests were not answered 206")
                 rates.setdefault(s.name, []).append(ok / secs)
     finally:
+        for reader in readers.values():
+            reader._store.close()  # its keep-alive connections and fetch threads
         for s in servers:
             s.stop()
         if not a.keep:
