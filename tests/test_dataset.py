@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import torch
 from torch.utils.data import DataLoader
@@ -242,6 +243,34 @@ def test_loader_without_slots_and_with_new_workers_each_epoch_agree(cache):
     # the same plan give the same batches
     sampler = CacheSampler(ds, 16, seed=2, num_workers=2)
     assert [digest(ds.__getitems__(b).collated) for b in sampler] == ref
+
+
+@pytest.mark.parametrize("persistent", [True, False])
+def test_worker_error_stops_the_workers_at_once_and_the_loader_recovers(tmp_path, persistent):
+    """A damaged shard: the ChecksumError names it, the loader's workers are gone by the time the
+    trainer sees it (not left to garbage collection, which took torch 5 s per worker), and once the
+    shard is repaired the same loader delivers a whole epoch again."""
+    path, data = build(tmp_path / "c.zarr", 128)
+    key = Path(path) / "teacher/hidden/c/7/0/0"  # the last shard of worker 1's stream (rows 112-127)
+    intact = key.read_bytes()
+    damaged = bytearray(intact)
+    damaged[len(damaged) // 2] ^= 0x40
+    key.write_bytes(bytes(damaged))
+    loader = CacheLoader(CacheDataset(path), 8, seed=0, shuffle=False, window_shards=1, num_workers=2,
+                         persistent_workers=persistent)
+    workers: list[psutil.Process] = []
+    caught = None
+    try:
+        for _ in loader:
+            workers = workers or psutil.Process().children()
+    except ChecksumError as e:  # (no ExceptionInfo kept: its traceback would hold the iterator's frames)
+        caught = (e.array, e.shard, e.row, str(e))
+    assert caught is not None and caught[:3] == ("teacher/hidden", 7, 120) and len(workers) >= 2
+    assert caught[3].startswith("row does not match its digest: array teacher/hidden, shard 7, row 120 ")
+    assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE], workers
+    key.write_bytes(intact)
+    loader.set_epoch(1)
+    assert sorted(np.concatenate([rows_of(b) for b in loader]).tolist()) == list(range(128))
 
 
 def test_lent_batches_are_never_overwritten_while_referenced(cache):
