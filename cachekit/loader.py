@@ -34,6 +34,7 @@ from __future__ import annotations
 import copy
 import os
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -227,6 +228,9 @@ class CacheLoader(DataLoader):
                                drop_last_batch=drop_last_batch)
         self._use_slots = num_workers > 0 and kwargs.get("collate_fn") in (None, collate) and slots != 0
         self._pin = bool(kwargs.pop("pin_memory", False)) if self._use_slots else False
+        if self._pin and not torch.accelerator.is_available():  # as torch's DataLoader: warn, do not pin
+            warnings.warn("pin_memory=True, but no accelerator is available: batches are not pinned", stacklevel=2)
+            self._pin = False
         self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
         kwargs.setdefault("collate_fn", collate)
         kwargs.setdefault("persistent_workers", num_workers > 0)

@@ -273,6 +273,25 @@ def test_worker_error_stops_the_workers_at_once_and_the_loader_recovers(tmp_path
     assert sorted(np.concatenate([rows_of(b) for b in loader]).tolist()) == list(range(128))
 
 
+def test_pin_memory_gives_the_same_batches_every_epoch(cache):
+    """pin_memory=True with the default persistent workers: the same batches as without, epoch after
+    epoch; pinned where an accelerator exists, and on a CPU-only machine a warning (as torch's own
+    DataLoader gives) instead of a failure."""
+    path, _ = cache
+    ref = CacheLoader(CacheDataset(path), 16, seed=4, num_workers=2)
+    if torch.accelerator.is_available():
+        pinned = CacheLoader(CacheDataset(path), 16, seed=4, num_workers=2, pin_memory=True)
+    else:
+        with pytest.warns(UserWarning, match="pin_memory=True, but no accelerator is available"):
+            pinned = CacheLoader(CacheDataset(path), 16, seed=4, num_workers=2, pin_memory=True)
+    for epoch in range(2):
+        ref.set_epoch(epoch)
+        pinned.set_epoch(epoch)
+        batches = list(pinned)
+        assert [digest(b) for b in batches] == [digest(b) for b in ref]
+        assert all(t.is_pinned() == torch.accelerator.is_available() for b in batches for t in b.values())
+
+
 def test_lent_batches_are_never_overwritten_while_referenced(cache):
     path, data = cache
     ds = CacheDataset(path)
