@@ -258,11 +258,12 @@ def test_worker_error_stops_the_workers_at_once_and_the_loader_recovers(tmp_path
     key.write_bytes(bytes(damaged))
     loader = CacheLoader(CacheDataset(path), 8, seed=0, shuffle=False, window_shards=1, num_workers=2,
                          persistent_workers=persistent)
+    others = {p.pid for p in psutil.Process().children()}  # e.g. persistent workers of earlier tests' loaders
     workers: list[psutil.Process] = []
     caught = None
     try:
         for _ in loader:
-            workers = workers or psutil.Process().children()
+            workers = workers or [p for p in psutil.Process().children() if p.pid not in others]
     except ChecksumError as e:  # (no ExceptionInfo kept: its traceback would hold the iterator's frames)
         caught = (e.array, e.shard, e.row, str(e))
     assert caught is not None and caught[:3] == ("teacher/hidden", 7, 120) and len(workers) >= 2
