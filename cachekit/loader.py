@@ -21,10 +21,11 @@ readers, keep-alive connections, receive buffers and slots. New processes would 
 each epoch, in memory the kernel must first zero: over HTTP that doubled the workers' CPU per byte
 (docs/performance.md, "Remote client").
 
-Errors. A cachekit error in a worker (a damaged shard's :class:`~cachekit.errors.ChecksumError`, a
-server that went away) reaches the trainer as itself, with its attributes (``shard``, ``row``, ...)
-and its one-line message; torch would re-raise a new exception of the same type from the worker's
-traceback text. Before raising, the loader shuts its workers down: left to torch's garbage
+Errors. With cachekit's :func:`~cachekit.dataset.collate` (the default), a cachekit error in a
+worker (a damaged shard's :class:`~cachekit.errors.ChecksumError`, a server that went away) reaches
+the trainer as itself, with its attributes (``shard``, ``row``, ...) and its one-line message;
+torch would re-raise a new exception of the same type from the worker's traceback text (which is
+what a collate_fn of your own gets). Before raising, the loader shuts its workers down: left to torch's garbage
 collection, the teardown of the iterator took 5 s per worker (torch 2.11). A persistent loader
 starts new workers at its next iteration.
 """
@@ -60,9 +61,12 @@ class _Slots:
     Worker side: :meth:`take` a slot the main process has given back (all are free at first).
     Main side: :meth:`lend` a filled slot to the trainer as views (no copy) and :meth:`reclaim` it
     once no tensor refers to it any more, or :meth:`copy_out` it and give it back at once.
-    Persistent workers keep their slots from pass to pass: the main process announces each pass
-    with the slots still lent (:meth:`new_run`), and at the pass's first batch a worker takes every
-    other slot as free again, those of batches torch discarded when the last pass was cut short too.
+    Which slots the trainer may still hold is also kept in a shared ``lent`` mask (workers × slots,
+    written by the main process only). A worker process's first batch, and the first batch of each
+    pass of a persistent worker, take every slot the mask does not mark as free: that recovers the
+    slots of batches torch discarded when the last pass was cut short, and a worker started anew
+    (after an error) never reuses a slot behind a batch the trainer still holds. Nothing is sent
+    per pass, so a worker that gets no batch for many passes has nothing piling up in its pipe.
     """
 
     def __init__(self, dataset: CacheDataset, batch_size: int, workers: int, slots: int):
@@ -76,49 +80,33 @@ class _Slots:
         self.give_back = [w for _, w in pipes]  # written by the main process
         self.batch_size = batch_size
         self.lent: list[tuple[int, int]] = []   # main side: slots the trainer may still hold
+        self.lent_mask = torch.zeros((workers, slots), dtype=torch.bool).share_memory_()  # the same, shared
         self._free: set[int] = set()            # worker side: free slots
-        self._next: set[int] | None = None      # worker side: the free slots for the next pass
         self._run: int | None = None            # worker side: the pass of the last batch
         self._pid: int | None = None
 
     def take(self, worker: int, timeout: float, run: int | None = None) -> int | None:
         """A free slot of ``worker`` for a batch of pass ``run`` (called in the worker), or None when
         none came back in time."""
-        if self._pid != os.getpid():
-            self._free, self._next, self._run, self._pid = set(range(len(self.buffers[worker]))), None, run, os.getpid()
         conn = self.freed[worker]
         while conn.poll(0):
-            self._receive(worker, conn.recv())
-        if run != self._run:
-            self._run = run
-            if self._next is not None:
-                self._free, self._next = self._next, None
+            self._free.add(conn.recv())
+        if self._pid != os.getpid() or run != self._run:  # a new process, or a new pass: see the class docstring
+            self._pid, self._run = os.getpid(), run
+            self._free = {s for s, lent in enumerate(self.lent_mask[worker].tolist()) if not lent}
         deadline = time.monotonic() + timeout
         while not self._free and conn.poll(max(0.0, deadline - time.monotonic())):
-            self._receive(worker, conn.recv())
+            self._free.add(conn.recv())
         return self._free.pop() if self._free else None
 
     def untake(self, slot: int) -> None:
         """Give back a slot this worker took but did not fill (its read failed)."""
         self._free.add(slot)
 
-    def _receive(self, worker: int, msg: int | tuple[int, ...]) -> None:
-        """A slot given back (int), or a new pass announced with the slots still lent (tuple)."""
-        if isinstance(msg, int):
-            self._free.add(msg)
-            if self._next is not None:
-                self._next.add(msg)
-        else:
-            self._next = set(range(len(self.buffers[worker]))) - set(msg)
-
-    def new_run(self) -> None:
-        """Announce a pass to persistent workers (main side, before it starts): see the class docstring."""
-        for w, conn in enumerate(self.give_back):
-            conn.send(tuple(s for ww, s in self.lent if ww == w))
-
     def lend(self, worker: int, slot: int, n: int) -> dict[str, torch.Tensor]:
         """The batch in a slot as views; the slot stays out until :meth:`reclaim` finds it unreferenced."""
         self.lent.append((worker, slot))
+        self.lent_mask[worker, slot] = True
         return {k: v[:n] for k, v in self.buffers[worker][slot].items()}
 
     def held(self, worker: int) -> int:
@@ -130,6 +118,7 @@ class _Slots:
         keep = []
         for w, s in self.lent:
             if _storage_refs(self.storages[w][s]._cdata) <= self.idle_refs:
+                self.lent_mask[w, s] = False  # (before the slot is sent: a worker reading the mask may take it)
                 self.give_back[w].send(s)
             else:
                 keep.append((w, s))
@@ -166,6 +155,7 @@ class _LoaderView(Dataset[dict[str, torch.Tensor]]):
     def __init__(self, dataset: CacheDataset):
         self.dataset = dataset
         self.slots: _Slots | None = None
+        self.deliver_errors = False  # the loader's collate is cachekit's, which passes a _Delivery through
         self._run: int | None = None  # worker side: the pass of the last batch
 
     def __len__(self) -> int:
@@ -176,8 +166,8 @@ class _LoaderView(Dataset[dict[str, torch.Tensor]]):
 
     def __getitems__(self, indices: Sequence[int]) -> Any:
         info = get_worker_info()
-        if info is None:
-            return self._items(None, indices)
+        if info is None or not self.deliver_errors:
+            return self._items(info, indices)
         try:
             return self._items(info, indices)
         except CachekitError as e:  # to the main process whole, with its attributes (shard, row, ...)
@@ -235,6 +225,7 @@ class CacheLoader(DataLoader):
         kwargs.setdefault("collate_fn", collate)
         kwargs.setdefault("persistent_workers", num_workers > 0)
         super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
+        self.dataset.deliver_errors = self.collate_fn is collate  # type: ignore[attr-defined]
         self._slots: _Slots | None = None  # kept from pass to pass with persistent workers
         self.cache_dataset = dataset
         self._delivered = 0
@@ -260,7 +251,6 @@ class CacheLoader(DataLoader):
             slots = _Slots(self.cache_dataset, s.batch_size, self.num_workers, self._n_slots)
         if slots is not None and self.persistent_workers:
             self._slots = slots
-            slots.new_run()  # (before the workers see the pass's first batch)
         view.slots = slots
         lend = slots is not None and _storage_refs is not None and not self._pin
         it = super().__iter__()

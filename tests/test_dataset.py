@@ -257,21 +257,46 @@ def test_worker_error_stops_the_workers_at_once_and_the_loader_recovers(tmp_path
     damaged[len(damaged) // 2] ^= 0x40
     key.write_bytes(bytes(damaged))
     loader = CacheLoader(CacheDataset(path), 8, seed=0, shuffle=False, window_shards=1, num_workers=2,
-                         persistent_workers=persistent)
+                         persistent_workers=persistent, slots=2)
     others = {p.pid for p in psutil.Process().children()}  # e.g. persistent workers of earlier tests' loaders
     workers: list[psutil.Process] = []
-    caught = None
+    caught, kept = None, None
     try:
-        for _ in loader:
+        for batch in loader:
             workers = workers or [p for p in psutil.Process().children() if p.pid not in others]
+            kept = batch  # the trainer still holds the last batch it got when the error comes
     except ChecksumError as e:  # (no ExceptionInfo kept: its traceback would hold the iterator's frames)
         caught = (e.array, e.shard, e.row, str(e))
     assert caught is not None and caught[:3] == ("teacher/hidden", 7, 120) and len(workers) >= 2
     assert caught[3].startswith("row does not match its digest: array teacher/hidden, shard 7, row 120 ")
     assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE], workers
+    assert kept is not None
+    kept_bits = {k: as_bits(v).copy() for k, v in kept.items()}
     key.write_bytes(intact)
     loader.set_epoch(1)
     assert sorted(np.concatenate([rows_of(b) for b in loader]).tolist()) == list(range(128))
+    # the new workers never refilled the slot behind the batch still held
+    assert all(np.array_equal(as_bits(v), kept_bits[k]) for k, v in kept.items())
+    check_batch(kept, data)
+
+
+def test_worker_error_through_a_custom_collate_fn(tmp_path):
+    """A collate_fn of the user's own: a worker's ChecksumError still arrives as a ChecksumError
+    (torch's copy of it), never as an error of the collate function."""
+    path, _ = build(tmp_path / "c.zarr", 64)
+    key = Path(path) / "teacher/hidden/c/3/0/0"
+    damaged = bytearray(key.read_bytes())
+    damaged[len(damaged) // 2] ^= 0x40
+    key.write_bytes(bytes(damaged))
+
+    def mine(batch):
+        return {**collate(batch), "step": torch.zeros(1)}
+
+    for workers in (0, 2):
+        loader = CacheLoader(CacheDataset(path), 8, seed=0, num_workers=workers, collate_fn=mine)
+        with pytest.raises(ChecksumError, match="shard 3"):
+            for batch in loader:
+                assert "step" in batch
 
 
 def test_pin_memory_gives_the_same_batches_every_epoch(cache):
