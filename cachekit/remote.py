@@ -378,8 +378,9 @@ class RemoteStore(Store):
             except (OSError, http.client.HTTPException) as e:
                 self._drop()
                 if isinstance(e, ssl.SSLCertVerificationError):  # no retry will make it trusted
-                    raise _final(RemoteError(f"{self.url}: the server's TLS certificate is not trusted ({e.verify_message}); "
-                                             "set SSL_CERT_FILE to a CA bundle that signs it"), 1) from None
+                    hint = "" if e.verify_code == 62 else "; set SSL_CERT_FILE to a CA bundle that signs it"  # 62: wrong host
+                    raise _final(RemoteError(f"{self.url}: the server's TLS certificate is not trusted "
+                                             f"({e.verify_message}){hint}"), 1) from None
                 if not reused:  # a reused connection may just have been closed by the server while idle
                     raise _Retry(f"{type(e).__name__}: {e}") from None
         try:

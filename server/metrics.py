@@ -67,7 +67,7 @@ def multiprocess_dir() -> str | None:
     The mode is prometheus_client's choice at its first import (``values.ValueClass``): a variable set
     later changes nothing, and is logged: this process's counts would be missing from the sums.
     """
-    path = os.environ.get(MULTIPROC_ENV)
+    path = os.environ.get(MULTIPROC_ENV) or os.environ.get(MULTIPROC_ENV.lower())  # (the old spelling works too)
     if not values.ValueClass._multiprocess:
         if path is not None:
             log.warning("%s is set, but prometheus_client was imported before it was: this process counts for itself",

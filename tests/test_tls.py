@@ -90,3 +90,17 @@ def test_untrusted_certificate_is_a_clear_error(tls_root: tuple[Path, Path, Path
         with pytest.raises(RemoteError, match="TLS certificate is not trusted .*SSL_CERT_FILE") as err:
             CacheReader(f"{base}/v1/caches/good.zarr/objects", storage_options={"retries": 8, "backoff": 2})
         assert getattr(err.value, "attempts", None) == 1 and time.monotonic() - t0 < 2  # not retried
+
+
+def test_certificate_for_another_host_is_a_clear_error(tls_root: tuple[Path, Path, Path, dict[str, np.ndarray]],
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The certificate is trusted but names 127.0.0.1, not "localhost": one line, no retries, and no
+    advice about CA bundles (trusting more would not help)."""
+    root, cert, key, _ = tls_root
+    monkeypatch.setenv("SSL_CERT_FILE", str(cert))
+    with live_server(ServerConfig(root=root, port=0), ssl_certfile=str(cert), ssl_keyfile=str(key)) as base:
+        url = base.replace("127.0.0.1", "localhost") + "/v1/caches/good.zarr/objects"
+        with pytest.raises(RemoteError, match="TLS certificate is not trusted .*[Hh]ostname mismatch") as err:
+            CacheReader(url, storage_options={"retries": 8, "backoff": 2})
+        assert "SSL_CERT_FILE" not in str(err.value) and getattr(err.value, "attempts", None) == 1
+
