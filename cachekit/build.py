@@ -142,6 +142,10 @@ def _dist() -> tuple[int, int, Callable[[], None]]:
         return 0, 1, lambda: None
     import torch.distributed as dist
 
+    if torch.cuda.is_available():
+        # One GPU per rank: without this every rank's teacher lands on cuda:0 (the teacher's "cuda"
+        # is the current device) and NCCL refuses ranks that share a GPU.
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     if not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     return dist.get_rank(), world, dist.barrier

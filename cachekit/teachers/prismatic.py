@@ -352,7 +352,9 @@ class PrismaticTeacher(Teacher):
             raise TeacherError(f"{type(self).__name__} needs a {self.config_cls.__name__}, got {type(config).__name__}")
         self.config, self.name, self.tokenizer = config, name, tokenizer
         self.checkpoint = Path(checkpoint) if checkpoint is not None else None
-        self.device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if device is None:  # the current GPU (a torchrun rank's own, see cachekit.build), else the CPU
+            device = torch.device("cuda", torch.cuda.current_device()) if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
         self.materialize = materialize
         self.normalizer: ActionNormalizer | None = None
         self._model: nn.Module | None = None
