@@ -104,6 +104,9 @@ def _software() -> dict[str, str]:
 def _deterministic() -> dict[str, Any]:
     """Force the settings that make a teacher pass reproducible, and say which were set."""
     torch.manual_seed(0)
+    # One intra-op thread: on the CPU a matmul's reduction order follows the thread count, so a
+    # build under torchrun (OMP_NUM_THREADS=1) differed in the last bit from one with 2 threads.
+    torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True, warn_only=False)
     torch.backends.cudnn.benchmark = False
     torch.backends.cudnn.deterministic = True
@@ -111,7 +114,7 @@ def _deterministic() -> dict[str, Any]:
     torch.backends.cudnn.allow_tf32 = False
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     return {"torch_seed": 0, "deterministic_algorithms": True, "cudnn_benchmark": False, "tf32": False,
-            "eval_mode": True, "batches_aligned_to_shards": True}
+            "cpu_threads": 1, "eval_mode": True, "batches_aligned_to_shards": True}
 
 
 def _identity(m: Manifest) -> dict[str, Any]:

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from cachekit.recompute import ulps
 from cachekit.dtypes import numpy_dtype
 
-from .conftest import run_cli
+from .conftest import REPO, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +86,26 @@ def test_checkpoint_teacher_end_to_end(toy_root: Path, tmp_path: Path) -> None:
     other = tmp_path / "other"
     run_cli("init-teacher", "tiny-cogact", str(other))
     assert "is not the teacher of" in run_cli("verify", str(out), "--recompute", "1", "--teacher", str(other), check=2).stderr
+
+
+def test_transformer_teacher_builds_the_same_in_any_process(toy_root: Path, tmp_path: Path) -> None:
+    """tiny-oft (real transformers modules) built in this process with 2 CPU threads and under
+    torchrun (2 ranks, OMP_NUM_THREADS=1): bitwise the same cache. Found by tools/gpu_check.py: before
+    builds pinned one intra-op thread, the last, one-row batch's actions differed by 7.7e-7."""
+    ckpt = tmp_path / "teacher"
+    run_cli("init-teacher", "tiny-oft", str(ckpt))
+    args = ["--dataset", str(toy_root), "--teacher", str(ckpt), "--num-workers", "0", "--quiet", "--batch-size", "8"]
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # what a process on 2 cores starts with
+    try:
+        one = json.loads(run_cli("build", *args, "--out", str(tmp_path / "one.zarr"), "--json").stdout)
+    finally:
+        torch.set_num_threads(before)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29523", "-m", "cachekit",
+           "build", *args, "--out", str(tmp_path / "ddp.zarr")]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr
+    assert one["rows"] % 8 == 1  # the toy's 57 rows end in a one-row batch, the case that differed
+    assert run_cli("diff", str(tmp_path / "one.zarr"), str(tmp_path / "ddp.zarr"), check=None).returncode == 0
+
