@@ -12,21 +12,10 @@ from __future__ import annotations
 import json
 import sys
 
-import torch
 import torch.distributed as dist
-import xxhash
+from _ddp_dataset_worker import BATCH, SEED, WORKERS, batch_record  # its sibling script (tests/ is sys.path[0])
 
 from cachekit.dataset import CacheDataset, CacheLoader
-
-SEED, BATCH, WORKERS = 11, 8, 2
-
-
-def batch_record(batch: dict[str, torch.Tensor]) -> tuple[list[int], str]:
-    h = xxhash.xxh3_128()
-    for k in sorted(batch):
-        t = batch[k]
-        h.update((t.view(torch.uint16) if t.dtype == torch.bfloat16 else t).contiguous().numpy().tobytes())
-    return (batch["index/row"] - 1).tolist(), h.hexdigest()
 
 
 def main() -> None:
