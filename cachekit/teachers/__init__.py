@@ -15,12 +15,15 @@ __all__ = ["TEACHERS", "ActionNormalizer", "CogactTeacher", "OftTeacher", "Prism
            "TeacherSpec", "load_teacher", "save_teacher"]
 
 #: Built-in teacher names -> constructors. ``tiny-*``: seeded random transformer teachers that run on a
-#: CPU in seconds; ``*-7b``: real-size configs for planning (``build_model(device="meta")``), not runnable.
+#: CPU in seconds; ``toy-*``: the same with a 6-block backbone (the demo's teachers, once trained on the toy
+#: task); ``*-7b``: real-size configs for planning (``build_model(device="meta")``), not runnable.
 TEACHERS = {
     "synthetic-oft": lambda: SyntheticTeacher("oft"),
     "synthetic-cogact": lambda: SyntheticTeacher("cogact"),
     "tiny-oft": lambda: OftTeacher.preset("tiny-oft"),
     "tiny-cogact": lambda: CogactTeacher.preset("tiny-cogact"),
+    "toy-oft": lambda: OftTeacher.preset("toy-oft"),
+    "toy-cogact": lambda: CogactTeacher.preset("toy-cogact"),
     "oft-7b": lambda: OftTeacher.preset("oft-7b"),
     "cogact-7b": lambda: CogactTeacher.preset("cogact-7b"),
 }

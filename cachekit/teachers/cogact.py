@@ -42,11 +42,11 @@ from torch import nn
 
 from ..schemas import ArraySpec
 from .prismatic import (
-    LLAMA2_7B, TINY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _Config, dinosiglip_towers,
+    LLAMA2_7B, TINY_LLM, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _Config, dinosiglip_towers,
 )
 
 __all__ = ["ActionModel", "COGACT_7B", "CogactConfig", "CogactPolicy", "CogactTeacher", "DIT_SIZES", "DiT", "DitConfig",
-           "TINY_COGACT", "cosine_betas", "ddim_timesteps", "row_seeds"]
+           "TINY_COGACT", "TOY_COGACT", "cosine_betas", "ddim_timesteps", "row_seeds"]
 
 #: CogACT's DiT sizes: name -> (depth, hidden, heads).
 DIT_SIZES: dict[str, tuple[int, int, int]] = {"S": (6, 384, 4), "B": (12, 768, 12), "L": (24, 1024, 16)}
@@ -285,6 +285,8 @@ def row_seeds(batch: Mapping[str, torch.Tensor], seed: int) -> list[int]:
 
 TINY_COGACT = CogactConfig(seed=1, image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
                            dit=DitConfig(depth=2, hidden_size=32, num_heads=2))
+#: The demo's CogACT teacher before training: tiny-cogact with a 6-block backbone (prunable; trained on the toy task).
+TOY_COGACT = TINY_COGACT.model_copy(update={"llm": TOY_LLM})
 COGACT_7B = CogactConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
                          llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, dit=dit_config("B"))
 
@@ -297,7 +299,8 @@ class CogactTeacher(PrismaticTeacher):
     cameras = ("primary",)
     causal = True
     suffix_description = "space token and </s> (the cognition token), always appended"
-    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-cogact": (TINY_COGACT, True), "cogact-7b": (COGACT_7B, False)}
+    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-cogact": (TINY_COGACT, True), "toy-cogact": (TOY_COGACT, True),
+                                                                       "cogact-7b": (COGACT_7B, False)}
     config: CogactConfig
 
     def _arrays(self) -> list[ArraySpec]:

@@ -35,10 +35,10 @@ from ..errors import TeacherError
 from ..schemas import ArraySpec
 from .base import ActionNormalizer, SourceRow
 from .prismatic import (
-    LLAMA2_7B, TINY_LLM, TINY_WORDS, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _bounds, dinosiglip_towers,
+    LLAMA2_7B, TINY_LLM, TINY_WORDS, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _bounds, dinosiglip_towers,
 )
 
-__all__ = ["L1RegressionActionHead", "MLPResNet", "OftConfig", "OftPolicy", "OftTeacher", "ProprioProjector", "OFT_7B", "TINY_OFT"]
+__all__ = ["L1RegressionActionHead", "MLPResNet", "OftConfig", "OftPolicy", "OftTeacher", "ProprioProjector", "OFT_7B", "TINY_OFT", "TOY_OFT"]
 
 
 class OftConfig(PrismaticConfig):
@@ -126,6 +126,8 @@ class OftPolicy(PrismaticVLM):
 
 TINY_OFT = OftConfig(image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
                      resize="lanczos", center_crop_scale=0.9, action_placeholder_id=TINY_WORDS.index("<act>") + 5)
+#: The demo's OFT teacher before training: tiny-oft's towers with a 6-block backbone (prunable; trained on the toy task).
+TOY_OFT = TINY_OFT.model_copy(update={"llm": TOY_LLM})
 OFT_7B = OftConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
                    llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, resize="lanczos",
                    center_crop_scale=0.9)
@@ -140,7 +142,8 @@ class OftTeacher(PrismaticTeacher):
     causal = False
     needs_state = True
     suffix_description = "space token (if missing); then, in forward, 56 action placeholders (embeddings zeroed) and </s>"
-    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-oft": (TINY_OFT, True), "oft-7b": (OFT_7B, False)}
+    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-oft": (TINY_OFT, True), "toy-oft": (TOY_OFT, True),
+                                                                       "oft-7b": (OFT_7B, False)}
     config: OftConfig
 
     def __init__(self, config: OftConfig, **kwargs: Any):

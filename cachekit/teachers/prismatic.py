@@ -49,7 +49,7 @@ from .synthetic import prompt_for
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
            "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
-           "SPACE_TOKEN", "TINY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
+           "SPACE_TOKEN", "TINY_LLM", "TOY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
            "dinosiglip_towers", "file_digest", "load_checkpoint", "save_teacher", "state_dict_bytes"]
 
 #: SentencePiece's lone-space piece (id 29871 in Llama-2): OpenVLA appends it after "Out:".
@@ -133,6 +133,10 @@ def dinosiglip_towers(dino: tuple[int, int, int], siglip: tuple[int, int, int], 
 #: The tiny presets' Llama: D = 64, 2 blocks of 4 heads.
 TINY_LLM = LlmConfig(vocab_size=128, hidden_size=64, intermediate_size=172, num_hidden_layers=2, num_attention_heads=4,
                      num_key_value_heads=4, max_position_embeddings=512)
+
+#: The toy presets' Llama (the demo's trainable teachers, deep enough to prune): D = 64, 6 blocks of 8 heads.
+TOY_LLM = LlmConfig(vocab_size=128, hidden_size=64, intermediate_size=256, num_hidden_layers=6, num_attention_heads=8,
+                    num_key_value_heads=8, max_position_embeddings=512)
 
 
 class PrismaticConfig(_Config):
