@@ -1,6 +1,6 @@
 """The ``cachekit`` command: one subcommand per stage, each a thin wrapper over a library function.
 
-Exit codes: 0 success; 1 a check ran and found a difference (verify, diff); 2 unusable input or
+Exit codes: 0 success; 1 a check ran and found a difference (verify; diff: contents differ or a side is damaged); 2 unusable input or
 usage (a clear one-line error; ``--debug`` shows the traceback); 130 interrupted.
 """
 
@@ -136,17 +136,30 @@ def _recompute(a: argparse.Namespace) -> int:
 
 
 def cmd_diff(a: argparse.Namespace) -> int:
-    """Compare two caches by content."""
+    """Compare two caches by verified content."""
     from .verify import diff
 
-    rep = diff(a.a, a.b)
+    rep = diff(a.a, a.b, workers=a.workers)
     lines = []
+    for which, loc, problems in (("first", rep.a, rep.damaged_a), ("second", rep.b, rep.damaged_b)):
+        for p in problems:
+            where = f" shard {p.shard}" if p.shard is not None else ""
+            lines.append(f"damaged ({which} cache, {loc}): {p.array}{where}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else ""))
     for d in rep.arrays:
         if d.identical:
             continue
-        extra = f", {d.differing_rows} rows in shards {d.differing_shards[:10]}, first rows {d.first_rows}, max |diff| {d.max_abs_diff}" if d.differing_rows else ""
+        mad = "unreadable (damaged)" if d.max_abs_diff is None else d.max_abs_diff
+        extra = (f", {d.differing_rows} rows in shards {d.differing_shards[:10]}, first rows {d.first_rows}, "
+                 f"max |diff| {mad}") if d.differing_rows else ""
         lines.append(f"{d.array}: {d.detail}{extra}")
-    lines.append("identical content" if rep.identical else f"caches differ ({rep.fingerprint_a} vs {rep.fingerprint_b})")
+    if rep.identical:
+        lines.append("identical content")
+    elif rep.damaged_a or rep.damaged_b:
+        sides = " and ".join(w for w, p in (("first", rep.damaged_a), ("second", rep.damaged_b)) if p)
+        lines.append(f"not identical: the {sides} cache {'is' if ' and ' not in sides else 'are'} damaged "
+                     "(its stored bytes do not match its manifest; run cachekit verify)")
+    else:
+        lines.append(f"caches differ ({rep.fingerprint_a} vs {rep.fingerprint_b})")
     _emit(rep.to_json(), a.json, "\n".join(lines))
     return 0 if rep.identical else 1
 
@@ -235,9 +248,11 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--force", action="store_true", help="with --recompute: compare even if the teacher's digests differ from the manifest")
     v.set_defaults(func=cmd_verify)
 
-    d = sub.add_parser("diff", help="compare two caches by content (exit 1 when they differ)")
+    d = sub.add_parser("diff", help="compare two caches by verified content (exit 1 when they differ or either is damaged)")
     d.add_argument("a", help="first cache")
     d.add_argument("b", help="second cache")
+    d.add_argument("--workers", type=int, default=os.cpu_count() or 2,
+                   help="parallel shard checks per cache, as for verify (default: CPU count)")
     d.add_argument("--json", action="store_true", help="print JSON")
     d.set_defaults(func=cmd_diff)
 

@@ -4,9 +4,13 @@ verify recomputes every row digest from the decoded bytes of every shard of ever
 parallel), compares them with the stored row digests and the manifest's shard fingerprints, and
 recomputes the array and cache fingerprints. It reports every problem, not only the first.
 
-diff compares two caches by content: arrays with equal fingerprints are identical whatever their
-codecs, chunking or shard size; for the others it names the differing shards (of the first cache),
-the first differing rows and the largest absolute difference.
+diff compares two caches by content it has verified: it runs verify's scan on both sides, so a
+damaged copy is never called identical because its manifest still carries the original's
+fingerprints. Rows are compared by digests recomputed from the decoded bytes (independent of
+codecs, chunking and shard size); for differing arrays it names the differing shards (of the first
+cache), the first differing rows and the largest absolute difference. A side whose stored bytes do
+not match its own manifest is reported as damaged, with verify's problems, and the two caches are
+then never identical (exit 1, like any difference).
 """
 
 from __future__ import annotations
@@ -83,15 +87,18 @@ def _check_shard(reader: CacheReader, shard: int) -> tuple[list[Problem], dict[s
     return problems, computed
 
 
-def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] | None = None) -> VerifyReport:
-    """Check every shard of every array of the cache at ``location``; see the module docstring."""
+def _scan(location: str, workers: int, storage_options: dict[str, Any] | None,
+          ) -> tuple[VerifyReport, dict[str, np.ndarray | None]]:
+    """verify's work, plus each array's row digests recomputed from its decoded bytes (None for an
+    array with a shard that could not be decoded)."""
     reader = CacheReader(location, storage_options=storage_options)  # manifest + metadata checks raise here
     problems: list[Problem] = []
     try:
         reader._check_metadata()
     except ChecksumError as e:
         problems.append(Problem(e.array or "?", None, "metadata", str(e)))
-        return VerifyReport(location, reader.fingerprint, None, reader.num_shards, len(reader.array_names), problems)
+        report = VerifyReport(location, reader.fingerprint, None, reader.num_shards, len(reader.array_names), problems)
+        return report, dict.fromkeys(reader.array_names)
     local = threading.local()
 
     def task(shard: int) -> tuple[list[Problem], dict[str, np.ndarray]]:
@@ -106,16 +113,24 @@ def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] |
         problems += probs
         for n in per_array:
             per_array[n].append(computed.get(n))
+    digests: dict[str, np.ndarray | None] = {
+        n: None if any(d is None for d in parts) else (np.concatenate(parts) if parts else np.empty(0, np.uint64))
+        for n, parts in per_array.items()}
     recomputed = None
     if not problems:
         fps = {}
         for spec in reader.manifest.arrays:
-            digests = np.concatenate(per_array[spec.name]) if per_array[spec.name] else np.empty(0, np.uint64)
-            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, digests)
+            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, digests[spec.name])
             if fps[spec.name] != reader.manifest.array_fingerprints[spec.name]:
                 problems.append(Problem(spec.name, None, "fingerprint", "array fingerprint differs from the manifest"))
         recomputed = cache_fingerprint(fps)
-    return VerifyReport(location, reader.fingerprint, recomputed, reader.num_shards, len(reader.array_names), problems)
+    report = VerifyReport(location, reader.fingerprint, recomputed, reader.num_shards, len(reader.array_names), problems)
+    return report, digests
+
+
+def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] | None = None) -> VerifyReport:
+    """Check every shard of every array of the cache at ``location``; see the module docstring."""
+    return _scan(location, workers, storage_options)[0]
 
 
 @dataclass
@@ -140,20 +155,19 @@ class DiffReport:
     fingerprint_a: str | None
     fingerprint_b: str | None
     arrays: list[ArrayDiff]
+    #: verify's problems with each side's stored bytes (empty: that side is intact).
+    damaged_a: list[Problem] = field(default_factory=list)
+    damaged_b: list[Problem] = field(default_factory=list)
 
     @property
     def identical(self) -> bool:
-        """True when the caches hold the same content."""
-        return self.fingerprint_a == self.fingerprint_b and all(d.identical for d in self.arrays)
+        """True when both caches are intact and hold the same content."""
+        return (not self.damaged_a and not self.damaged_b and self.fingerprint_a == self.fingerprint_b
+                and all(d.identical for d in self.arrays))
 
     def to_json(self) -> dict[str, Any]:
         """JSON-able form (``--json``)."""
         return {**asdict(self), "identical": self.identical}
-
-
-def _all_digests(r: CacheReader, name: str) -> np.ndarray:
-    j = r.array_names.index(name)
-    return np.concatenate([r.row_digests(s)[:, j] for s in range(r.num_shards)])
 
 
 def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float | int:
@@ -165,9 +179,27 @@ def _max_abs_diff(a: np.ndarray, b: np.ndarray) -> float | int:
     return float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
 
 
-def diff(a: str, b: str, *, max_rows: int = 4096) -> DiffReport:
-    """Compare the content of caches ``a`` and ``b``; the max |difference| is taken over at most ``max_rows`` rows."""
-    ra, rb = CacheReader(a), CacheReader(b)
+def _side(location: str, workers: int, storage_options: dict[str, Any] | None,
+          ) -> tuple[CacheReader | None, list[Problem], dict[str, np.ndarray | None]]:
+    """One side of a diff: its reader (None when its manifest itself is damaged), verify's problems, its digests."""
+    try:
+        report, digests = _scan(location, workers, storage_options)
+    except ChecksumError as e:  # the manifest no longer matches its own digest: nothing in it can be trusted
+        return None, [Problem(e.array or "zarr.json", e.shard, "manifest", str(e))], {}
+    return CacheReader(location, storage_options=storage_options), report.problems, digests
+
+
+def diff(a: str, b: str, *, max_rows: int = 4096, workers: int = 2,
+         storage_options: dict[str, Any] | None = None) -> DiffReport:
+    """Compare the verified content of caches ``a`` and ``b`` (see the module docstring).
+
+    The max |difference| is taken over at most ``max_rows`` differing rows. ``workers`` threads verify each
+    side. A cache that cannot be opened at all (no manifest, unreadable) raises, as for verify.
+    """
+    ra, problems_a, digests_a = _side(a, workers, storage_options)
+    rb, problems_b, digests_b = _side(b, workers, storage_options)
+    if ra is None or rb is None:
+        return DiffReport(a, b, ra.fingerprint if ra else None, rb.fingerprint if rb else None, [], problems_a, problems_b)
     out: list[ArrayDiff] = []
     for name in sorted(set(ra.array_names) | set(rb.array_names)):
         if name not in ra.specs or name not in rb.specs:
@@ -177,12 +209,20 @@ def diff(a: str, b: str, *, max_rows: int = 4096) -> DiffReport:
         if (sa.dtype, sa.row_shape, ra.rows) != (sb.dtype, sb.row_shape, rb.rows):
             out.append(ArrayDiff(name, False, f"{ra.rows}x{sa.row_shape} {sa.dtype} vs {rb.rows}x{sb.row_shape} {sb.dtype}"))
             continue
-        if ra.manifest.array_fingerprints[name] == rb.manifest.array_fingerprints[name]:
+        da, db = digests_a.get(name), digests_b.get(name)
+        if da is None or db is None:
+            sides = " and ".join(w for w, d in (("the first", da), ("the second", db)) if d is None)
+            out.append(ArrayDiff(name, False, f"cannot be compared: undecodable in {sides} cache"))
+            continue
+        rows = np.flatnonzero(da != db)
+        if not rows.size:
             out.append(ArrayDiff(name, True))
             continue
-        rows = np.flatnonzero(_all_digests(ra, name) != _all_digests(rb, name))
         sample = rows[:max_rows]
-        mad = _max_abs_diff(ra.read_indices(sample, [name])[name], rb.read_indices(sample, [name])[name]) if sample.size else None
+        try:
+            mad = _max_abs_diff(ra.read_indices(sample, [name])[name], rb.read_indices(sample, [name])[name])
+        except ChecksumError:  # the differing rows are the damaged ones: their values cannot be read verified
+            mad = None
         shards = sorted({int(r) // ra.manifest.shard_rows for r in rows})
         out.append(ArrayDiff(name, False, "content differs", int(rows.size), shards, [int(r) for r in rows[:10]], mad))
-    return DiffReport(a, b, ra.fingerprint, rb.fingerprint, out)
+    return DiffReport(a, b, ra.fingerprint, rb.fingerprint, out, problems_a, problems_b)

@@ -377,3 +377,110 @@ def test_cli_diff_one_changed_byte(pristine, tmp_path: Path, name: str, row: int
     assert d["differing_shards"] == [row // S]
     assert d["first_rows"] == [row]
     assert d["max_abs_diff"] == want_diff, f"max |diff| {d['max_abs_diff']}, introduced {want_diff}"
+
+
+# -- diff compares verified content ----------------------------------------------------------------
+
+def test_cli_diff_names_the_damaged_copy(pristine, tmp_path: Path) -> None:
+    """The reported defect: a copy with one flipped byte in a teacher/hidden shard was called identical
+    (exit 0) because diff compared manifest fingerprints only. Now it names the damaged side, the
+    array, shard and row, and exits 1."""
+    path, data = pristine
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(path, copy)
+    obj = shard_object("teacher/hidden", 1)
+    flip(copy, obj, damage_position(copy, obj, "chunk", data))
+    for args, damaged in (((str(path), str(copy)), "second"), ((str(copy), str(path)), "first")):
+        proc = run_cli("diff", *args, check=1)
+        no_traceback(proc)
+        lines = proc.stdout.strip().splitlines()
+        assert lines[0].startswith(f"damaged ({damaged} cache, {copy}): teacher/hidden shard 1: checksum:"), lines
+        assert lines[-1].startswith(f"not identical: the {damaged} cache is damaged"), lines
+        rep = json.loads(run_cli("diff", *args, "--json", check=1).stdout)
+        problems = rep[f"damaged_{'ab'[damaged == 'second']}"]
+        assert rep["identical"] is False and rep[f"damaged_{'ba'[damaged == 'second']}"] == []
+        assert [(p["array"], p["shard"], p["kind"]) for p in problems] == [("teacher/hidden", 1, "checksum")]
+        (hidden,) = [d for d in rep["arrays"] if d["array"] == "teacher/hidden"]
+        row = problems[0]["rows"][0]
+        assert hidden["identical"] is False and hidden["first_rows"] == [row] and rows_of(1)[0] <= row < rows_of(1)[1]
+        assert all(d["identical"] for d in rep["arrays"] if d["array"] != "teacher/hidden")
+
+
+def test_cli_diff_both_damaged_manifest(pristine, tmp_path: Path) -> None:
+    """A damaged manifest (the root of trust) on one side: diff reports that side, exit 1, one line each."""
+    path, _ = pristine
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(path, copy)
+    raw = json.loads((copy / "zarr.json").read_text())
+    raw["attributes"]["cachekit"]["provenance"]["build"]["batch_size"] = 9  # valid JSON, no longer its digest
+    (copy / "zarr.json").write_text(json.dumps(raw))
+    proc = run_cli("diff", str(path), str(copy), check=1)
+    no_traceback(proc)
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith(f"damaged (second cache, {copy}): ") and "manifest" in lines[0], lines
+    assert lines[1].startswith("not identical: the second cache is damaged")
+
+
+def _random_flips(path: Path, rng: np.random.Generator, per_object: int) -> list[tuple[str, int, int]]:
+    """(object, position, xor mask) for ``per_object`` distinct random positions in every stored object."""
+    out = []
+    for obj in OBJECTS:
+        size = (path / obj).stat().st_size
+        for pos in rng.choice(size, size=min(per_object, size), replace=False):
+            out.append((obj, int(pos), int(rng.integers(1, 256))))
+    return out
+
+
+def _is_padding(path: Path, obj: str, pos: int, data: dict[str, np.ndarray]) -> bool:
+    """Whether ``pos`` lies past the array's last row inside an uncompressed edge chunk: bytes no reader
+    returns (only ``checksums/rows`` has them here: its 16-row chunk holds the last shard's 8 rows)."""
+    kind, name, shard = object_kind(obj)
+    if kind != "shard" or name in CODEC_OF:
+        return False
+    size, index_nbytes, index = index_layout(path, obj)
+    if pos >= size - index_nbytes:
+        return False
+    row_nbytes = 8 * len(ARRAYS) if name == CHECKSUMS else data[name][0:1].nbytes
+    chunk = S if name == CHECKSUMS else CHUNK_ROWS[name]
+    a, b = rows_of(shard)
+    for c, (offset, nbytes) in enumerate(index):
+        if offset <= pos < offset + nbytes:
+            valid = max(0, min(chunk, b - a - c * chunk)) * row_nbytes
+            return pos - int(offset) >= valid
+    return False
+
+
+@pytest.mark.slow
+def test_fuzz_diff_and_verify_refuse_every_random_byte_flip(pristine, tmp_path: Path) -> None:
+    """Random single-byte changes (any xor mask, any position) in every kind of stored object: the manifest,
+    group and array metadata, content shards (chunks and shard indices), row-digest shards. verify and
+    diff against the pristine original (both orders) must be non-zero on every change of content, and
+    zero on the few that change only padding (bytes past the last row of an edge chunk)."""
+    path, data = pristine
+    flips = _random_flips(path, np.random.default_rng(2026), per_object=3)
+    kinds = {object_kind(o)[0] for o, _, _ in flips}
+    assert kinds == {"manifest", "group-metadata", "array-metadata", "shard"}
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(path, copy)
+    wrong: list[str] = []
+    padding = 0
+    for obj, pos, mask in flips:
+        before = (copy / obj).read_bytes()
+        damaged = bytearray(before)
+        damaged[pos] ^= mask
+        (copy / obj).write_bytes(bytes(damaged))
+        try:
+            codes = [run_cli(*args, check=None) for args in
+                     (("verify", str(copy)), ("diff", str(path), str(copy)), ("diff", str(copy), str(path)))]
+            for proc in codes:
+                no_traceback(proc)
+            harmless = _is_padding(copy, obj, pos, data)
+            padding += harmless
+            if any((c.returncode == 0) != harmless for c in codes):
+                wrong.append(f"{obj}@{pos}^{mask:#x} ({'padding' if harmless else 'content'}): "
+                             f"verify {codes[0].returncode}, diff {codes[1].returncode}/{codes[2].returncode}")
+        finally:
+            (copy / obj).write_bytes(before)
+    assert not wrong, f"{len(wrong)} of {len(flips)} flips judged wrongly:\n" + "\n".join(wrong)
+    assert padding < len(flips) // 10  # the draw exercises content, not padding
+    assert run_cli("diff", str(path), str(copy), check=0).stdout.strip() == "identical content"
