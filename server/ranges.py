@@ -5,8 +5,14 @@ The server's rules, each from the RFC:
 * ``Range`` whose unit is not ``bytes`` or whose value does not parse is **ignored** (§14.2: the
   server "MAY ignore the Range header field"; it then sends 200 and the whole object). So is a
   range-spec whose last-pos is below its first-pos (§14.1.1: that makes the ranges-specifier
-  invalid), and a header with more than :data:`MAX_RANGES` parts (§14.2 allows ignoring requests
-  that look like denial of service).
+  invalid), and a header with more than :data:`MAX_RANGES` parts or longer than
+  :data:`MAX_RANGE_HEADER` characters (§14.2 allows ignoring requests that look like denial of service).
+* Positions are decimal numerals of any length (§14.1.1 asks recipients to "anticipate potentially
+  large decimal numerals and prevent parse errors due to integer conversion overflows"): a numeral of
+  more than :data:`MAX_POSITION_DIGITS` significant digits exceeds any object's size and is read as
+  :data:`HUGE`, without ever converting the long string (Python's ``int()`` refuses numerals over
+  4,300 digits with a ``ValueError``). A huge first-pos is past the object (416 if no other range
+  overlaps), a huge last-pos or suffix-length takes the object to its end.
 * A valid header none of whose ranges overlaps the object is **unsatisfiable**: 416 with
   ``Content-Range: bytes */<length>`` (§15.5.17). A zero-length object satisfies no range.
 * Satisfiable ranges are clipped to the object; overlapping or touching ranges are merged (§14.2
@@ -23,7 +29,10 @@ import re
 from dataclasses import dataclass
 
 __all__ = [
+    "HUGE",
+    "MAX_POSITION_DIGITS",
     "MAX_RANGES",
+    "MAX_RANGE_HEADER",
     "ByteRange",
     "Unsatisfiable",
     "etag_matches_if_none_match",
@@ -34,7 +43,19 @@ __all__ = [
 ]
 
 MAX_RANGES = 64
-_SPEC = re.compile(r"^(?:(\d+)-(\d*)|-(\d+))$")
+#: Longest Range value parsed (64 ranges of two 19-digit positions fit with room to spare); longer: ignored.
+MAX_RANGE_HEADER = 4096
+#: Significant digits of the largest position read as written (objects are < 2**63 bytes).
+MAX_POSITION_DIGITS = 18
+#: What a longer numeral stands for: larger than any object's size.
+HUGE = 2**63 - 1
+_SPEC = re.compile(r"(?:([0-9]+)-([0-9]*)|-([0-9]+))")  # ASCII digits only: \d would also match other scripts' digits
+
+
+def _position(digits: str) -> int:
+    """A decimal numeral as an int, saturating at :data:`HUGE` without converting long strings."""
+    significant = digits.lstrip("0")
+    return HUGE if len(significant) > MAX_POSITION_DIGITS else int(significant or "0")
 
 
 @dataclass(frozen=True)
@@ -66,6 +87,8 @@ def parse_range(header: str | None) -> list[Spec] | None:
     """The range-specs of a ``Range`` value, or None when the header is absent or must be ignored."""
     if header is None:
         return None
+    if len(header) > MAX_RANGE_HEADER:
+        return None
     unit, sep, rest = header.partition("=")
     if not sep or unit.strip().lower() != "bytes":
         return None
@@ -77,15 +100,15 @@ def parse_range(header: str | None) -> list[Spec] | None:
         part = part.strip(" \t")
         if not part:  # RFC 9110's #rule allows empty list elements; they carry nothing
             continue
-        m = _SPEC.match(part)
+        m = _SPEC.fullmatch(part)
         if m is None:
             return None
         first, last, suffix = m.groups()
         if suffix is not None:
-            specs.append((None, int(suffix)))
+            specs.append((None, _position(suffix)))
             continue
-        lo = int(first)
-        hi = int(last) if last else None
+        lo = _position(first)
+        hi = _position(last) if last else None
         if hi is not None and hi < lo:
             return None
         specs.append((lo, hi))

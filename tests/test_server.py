@@ -335,6 +335,15 @@ def _range_cases(size: int) -> list[tuple[str, int, slice | None]]:
         ("0-5", 200, None),
         (",".join(f"bytes={i}-{i}" for i in range(3)), 200, None),  # "bytes=" only once
         ("bytes=" + ",".join(f"{2 * i}-{2 * i}" for i in range(65)), 200, None),  # too many parts: ignored
+        # numerals past Python's 4,300-digit int() limit used to answer 500 (ValueError); a header that
+        # long is ignored, and long numerals in a shorter one saturate (RFC 9110 §14.1.1's advice)
+        ("bytes=" + "9" * 5000 + "-", 200, None),
+        ("bytes=0-" + "9" * 4301, 200, None),
+        ("bytes=" + "9" * 1000 + "-", 416, None),  # past any object
+        ("bytes=0-" + "9" * 1000, 206, slice(0, None)),  # to the end
+        ("bytes=-" + "9" * 1000, 206, slice(0, None)),  # the whole object
+        ("bytes=" + "0" * 2000 + "3-" + "0" * 2000 + "7", 206, slice(3, 8)),  # leading zeros are not significant
+        ("bytes=99999999999999999999-", 416, None),  # 20 digits: over int64, still past the object
     ]
 
 
@@ -777,6 +786,17 @@ def test_ranges_cover_exactly_the_requested_bytes(size: int, specs: list[tuple[i
     assert covered == sorted(wanted)  # exactly the bytes asked for, in order, each once
     assert all(0 <= r.start < r.stop <= size for r in ranges)
     assert all(x.stop < y.start for x, y in zip(ranges, ranges[1:]))  # merged: never touching
+
+
+def test_range_numerals_are_ascii_and_bounded() -> None:
+    from cachekit.server.ranges import HUGE, MAX_RANGE_HEADER
+
+    assert parse_range("bytes=\u0661-\u0662") is None  # Arabic-Indic digits: int() would take them, the RFC does not
+    assert parse_range("bytes=1-2\n") is None
+    assert parse_range("bytes=" + "1" * 30 + "-" + "2" * 30) == [(HUGE, HUGE)]
+    assert parse_range("bytes=0-" + "9" * 18) == [(0, 10**18 - 1)]  # 18 significant digits: exact
+    assert parse_range("bytes=0-" + "1" * (MAX_RANGE_HEADER - 8)) is not None
+    assert parse_range("bytes=0-" + "1" * (MAX_RANGE_HEADER - 7)) is None
 
 
 def test_byte_range_content_range() -> None:
