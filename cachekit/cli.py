@@ -171,7 +171,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
     from .server import ServerConfig, serve
 
     serve(ServerConfig(root=Path(a.root), host=a.host, port=a.port, workers=a.workers,
-                       token_file=Path(a.token_file) if a.token_file else None))
+                       token_file=Path(a.token_file) if a.token_file else None, max_connections=a.max_connections,
+                       header_timeout=a.header_timeout))
     return 0
 
 
@@ -262,6 +263,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
     s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
+    s.add_argument("--max-connections", type=int, default=1024,
+                   help="open connections per worker (default 1024); beyond it, connections waiting for a request are closed oldest first")
+    s.add_argument("--header-timeout", type=float, default=10.0, metavar="SECONDS",
+                   help="time a connection has to send a complete request head (default 10 s); then it is closed")
     s.set_defaults(func=cmd_serve)
 
     m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")

@@ -38,6 +38,7 @@ from .metrics import Metrics, workers_directory
 from .middleware import ApiError, AuthMiddleware, MetricsMiddleware, ReadOnlyMiddleware, error_response
 from .objects import DIGEST_ALGORITHM, DIGEST_HEADER, DigestCache, ObjectResponse, content_type_for, new_boundary, object_etag
 from .paths import ObjectNotFound, OpenObject, key_segments, open_beneath, split_target
+from .protocol import ConnectionLimits, protocol_factory, raise_descriptor_limit
 from .ranges import (
     ByteRange,
     Unsatisfiable,
@@ -380,13 +381,17 @@ def app_from_env() -> FastAPI:
 
 
 def _log_config(level: str) -> dict[str, Any]:
-    """uvicorn's logging configuration, plus the server's own logger on uvicorn's handler."""
+    """uvicorn's logging configuration, plus the server's own logger on uvicorn's handler; repeated
+    messages of uvicorn's and asyncio's loggers are rate-limited (:class:`~cachekit.server.protocol.RateLimitFilter`)."""
     import copy
 
     from uvicorn.config import LOGGING_CONFIG
 
     cfg = copy.deepcopy(LOGGING_CONFIG)
+    cfg["filters"] = {"rate_limit": {"()": "cachekit.server.protocol.RateLimitFilter"}}
+    cfg["handlers"]["default"]["filters"] = ["rate_limit"]
     cfg["loggers"]["cachekit.server"] = {"handlers": ["default"], "level": level.upper(), "propagate": False}
+    cfg["loggers"]["asyncio"] = {"handlers": ["default"], "level": "WARNING", "propagate": False}  # accept() errors
     return cfg
 
 
@@ -396,11 +401,14 @@ def uvicorn_options(config: ServerConfig) -> dict[str, Any]:
     HTTP/1.1 through httptools on asyncio's own event loop: both hand a response body's
     ``memoryview`` to the socket without reading it in user space, which the zero-copy object
     response relies on (``cachekit.server.objects``); h11 would copy every body, and uvloop's
-    transport is not needed for speed here.
+    transport is not needed for speed here. The httptools protocol is cachekit's guarded subclass
+    (:mod:`cachekit.server.protocol`): header deadline, head limits, connection limit.
     """
+    limits = ConnectionLimits(header_timeout=config.header_timeout, max_header_bytes=config.max_header_bytes,
+                              max_headers=config.max_headers, max_connections=config.max_connections)
     return dict(host=config.host, port=config.port, log_level=config.log_level, access_log=config.access_log,
-                http="httptools", loop="asyncio", lifespan="on", server_header=False, proxy_headers=False,
-                log_config=_log_config(config.log_level))
+                http=protocol_factory(limits), loop="asyncio", lifespan="on", server_header=False, proxy_headers=False,
+                timeout_keep_alive=config.keep_alive_timeout, log_config=_log_config(config.log_level))
 
 
 def serve(config: ServerConfig) -> None:
@@ -413,6 +421,7 @@ def serve(config: ServerConfig) -> None:
     import uvicorn
 
     config.validate()
+    raise_descriptor_limit()  # before the options: the connection limit is capped below it
     common = uvicorn_options(config)
     if config.workers == 1:
         uvicorn.run(create_app(config), **common)

@@ -51,6 +51,18 @@ class ServerConfig:
     """uvicorn's log level."""
     access_log: bool = False
     """One log line per request (off by default: a Zarr client makes thousands of range requests)."""
+    header_timeout: float = 10.0
+    """Seconds a connection may take to send a complete request head, from its opening or the end of
+    its previous response (nginx's ``client_header_timeout``); then it is closed (408 if it sent part)."""
+    keep_alive_timeout: float = 5.0
+    """Seconds an idle keep-alive connection stays open after a response (uvicorn's ``timeout_keep_alive``)."""
+    max_connections: int = 1024
+    """Open connections per worker; beyond it, connections waiting for a request are closed oldest
+    first (capped below the process's descriptor limit; nginx's ``worker_connections``)."""
+    max_header_bytes: int = 16 * 1024
+    """Request line plus headers of one request; more is answered 431 (nginx's ``large_client_header_buffers``)."""
+    max_headers: int = 100
+    """Header fields of one request; more is answered 431."""
 
     def problems(self) -> list[str]:
         """Every problem with this configuration (empty when it is usable)."""
@@ -70,6 +82,15 @@ class ServerConfig:
             out.append(f"digest_cache_entries must be >= 0, got {self.digest_cache_entries}")
         if self.io_threads < 1:
             out.append(f"io_threads must be >= 1, got {self.io_threads}")
+        for name in ("header_timeout", "keep_alive_timeout"):
+            if not getattr(self, name) > 0:
+                out.append(f"{name} must be > 0 seconds, got {getattr(self, name)}")
+        if self.max_connections < 1:
+            out.append(f"max_connections must be >= 1, got {self.max_connections}")
+        if self.max_header_bytes < 1024:
+            out.append(f"max_header_bytes must be >= 1024, got {self.max_header_bytes}")
+        if self.max_headers < 8:
+            out.append(f"max_headers must be >= 8, got {self.max_headers}")
         if self.token_file is not None:
             try:
                 read_token(self.token_file)
@@ -118,9 +139,10 @@ class ServerConfig:
                     kwargs[f.name] = Path(raw)
                 elif f.name == "token_file":
                     kwargs[f.name] = Path(raw) if raw else None
-                elif f.name in ("port", "workers", "chunk_bytes", "digest_cache_entries", "io_threads"):
+                elif f.name in ("port", "workers", "chunk_bytes", "digest_cache_entries", "io_threads", "max_connections",
+                                "max_header_bytes", "max_headers"):
                     kwargs[f.name] = int(raw)
-                elif f.name == "rescan_seconds":
+                elif f.name in ("rescan_seconds", "header_timeout", "keep_alive_timeout"):
                     kwargs[f.name] = float(raw)
                 elif f.name == "access_log":
                     kwargs[f.name] = raw not in ("", "0", "false", "False")
