@@ -27,14 +27,15 @@ from tqdm import tqdm
 
 from . import __version__
 from .dtypes import to_numpy
-from .errors import ConfigError, ResumeMismatchError
+from .errors import CachekitError, ConfigError, DatasetError, ResumeMismatchError, StorageError
 from .fingerprint import digest_json
 from .schemas import ArraySpec, BuildConfig, DatasetProvenance, Manifest, Provenance
 from .source import PreparedRows, Source, collate_rows, open_source
-from .store import ObjectStore, open_store
+from .store import ObjectStore, format_bytes, free_bytes, is_url, open_store, storage_error
 from .teachers import load_teacher
 from .teachers.base import Teacher
-from .writer import CacheWriter
+from .workers import WorkerInit
+from .writer import CacheWriter, remove_leftovers, row_bytes
 
 __all__ = ["BuildOptions", "INDEX_ARRAYS", "build", "resolve_arrays"]
 
@@ -155,7 +156,24 @@ def _dist() -> tuple[int, int, Callable[[], None]]:
 
 
 def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest | None:
-    """Run (or resume) a build. Returns the sealed manifest on the rank that sealed it, else None."""
+    """Run (or resume) a build. Returns the sealed manifest on the rank that sealed it, else None.
+
+    Every option and the dataset are checked before the output is created. An I/O failure (disk
+    full, permission denied) becomes a :class:`StorageError` naming the path (exit 74); a row the
+    dataset cannot deliver, a :class:`DatasetError` naming its episode, frame and file. Either way
+    what was committed stays, and ``--resume`` continues once the cause is fixed.
+    """
+    try:
+        return _build(opts, log)
+    except CachekitError:
+        raise
+    except OSError as e:
+        if not e.errno:
+            raise
+        raise storage_error(e, opts.out) from e
+
+
+def _build(opts: BuildOptions, log: Callable[[str], None]) -> Manifest | None:
     rank, world, barrier = _dist()
     if opts.batch_size <= 0:
         raise ConfigError(f"--batch-size must be positive, got {opts.batch_size}")
@@ -217,13 +235,48 @@ def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source
             raise ResumeMismatchError(f"cannot resume {opts.out}: it was built with other {', '.join(differ)} "
                                       "(rerun with the original settings, or build into a new path)")
         if old.status == "complete":
-            log(f"{opts.out} is already complete (fingerprint {old.fingerprint}); nothing to do")
+            # killed after sealing but before the journal was removed, or with a torn write left: tidy up
+            removed = remove_leftovers(ObjectStore(open_store(opts.out, read_only=False)), journal=True)
+            tidy = f"; removed {len(removed)} leftover object(s) of the build ({', '.join(removed[:3])})" if removed else ""
+            log(f"{opts.out} is already complete (fingerprint {old.fingerprint}); nothing to do{tidy}")
             return old
-        done = old.num_shards - len(CacheWriter.open(opts.out, repair=True).pending_shards())
-        log(f"resuming {opts.out}: {done} of {old.num_shards} shards already committed")
+        writer = CacheWriter.open(opts.out, repair=True)
+        try:
+            pending = writer.pending_shards()
+            _check_space(opts.out, writer.pending_bytes())
+        finally:
+            writer.close()
+        log(f"resuming {opts.out}: {old.num_shards - len(pending)} of {old.num_shards} shards already committed")
         return None
+    _check_space(opts.out, source.rows * row_bytes(arrays))
     CacheWriter.create(opts.out, arrays=arrays, rows=source.rows, shard_rows=opts.shard_rows, provenance=provenance).close()
     return None
+
+
+def _check_space(out: str, needed: int) -> None:
+    """StorageError when a local output's file system has less free space than ``needed`` bytes.
+
+    ``needed`` is the logical size of what is left to write (the row digests included): an upper
+    bound, since the codecs only shrink. Compressible arrays (camera frames) may need less, so a
+    build this refuses might have fitted; one it lets through can still fail if others fill the disk.
+    """
+    if is_url(out):
+        return
+    free = free_bytes(out)
+    if free is not None and free < needed:
+        raise StorageError(f"not enough space for {out}: the build needs up to {format_bytes(needed)} "
+                           f"(logical size, before compression), {format_bytes(free)} free there")
+
+
+def _one_line(e: DatasetError) -> str:
+    """A DatasetError raised in a DataLoader worker arrives wrapped with the worker's traceback: its
+    own message is the last line."""
+    text = str(e).strip()
+    if "Original Traceback" not in text:
+        return text
+    last = text.splitlines()[-1]
+    prefix = f"{type(e).__module__}.{type(e).__name__}: "
+    return last[len(prefix):] if last.startswith(prefix) else last
 
 
 def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int], opts: BuildOptions, rank: int) -> None:
@@ -233,11 +286,11 @@ def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int
     loader = torch.utils.data.DataLoader(
         PreparedRows(source, teacher), batch_sampler=[idx for _, idx in plan], num_workers=opts.num_workers,
         collate_fn=collate_rows, prefetch_factor=4 if opts.num_workers else None, multiprocessing_context="spawn" if opts.num_workers else None,
+        worker_init_fn=WorkerInit() if opts.num_workers else None,  # workers die with the build, even by SIGKILL
     )
     total = sum(len(idx) for _, idx in plan)
     bar = tqdm(total=total, unit="row", disable=not opts.progress or rank != 0, desc="build", smoothing=0.1)
     parts: dict[str, list[np.ndarray]] = {}
-    current = None
     teacher_names = [a.name for a in writer.manifest.arrays]
     t0 = time.perf_counter()
 
@@ -248,7 +301,24 @@ def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int
         writer.submit_shard(shard, {k: data[k] for k in teacher_names}, source_digest=src)
         parts.clear()
 
-    for (shard, idx), batch in zip(plan, loader, strict=True):
+    batches = iter(loader)
+    try:
+        _feed(writer, plan, batches, teacher, parts, bar, flush)
+    except DatasetError as e:
+        raise DatasetError(f"{_one_line(e)} (the shards committed so far stay in {writer.location}: "
+                           "rerun with --resume once the dataset is fixed)") from None
+    finally:  # stop the workers now, on errors too (torch's private API; absent without workers)
+        getattr(batches, "_shutdown_workers", lambda: None)()
+    bar.close()
+    if opts.progress and rank == 0:
+        dt = time.perf_counter() - t0
+        tqdm.write(f"built {total} rows in {dt:.1f}s ({total / max(dt, 1e-9):.0f} rows/s)")
+
+
+def _feed(writer: CacheWriter, plan: list[tuple[int, list[int]]], batches: Any, teacher: Teacher,
+          parts: dict[str, list[np.ndarray]], bar: Any, flush: Callable[[int], None]) -> None:
+    current = None
+    for (shard, idx), batch in zip(plan, batches, strict=True):
         if current is not None and shard != current:
             flush(current)
         current = shard
@@ -262,7 +332,3 @@ def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int
     if current is not None:
         flush(current)
     writer.flush()
-    bar.close()
-    if opts.progress and rank == 0:
-        dt = time.perf_counter() - t0
-        tqdm.write(f"built {total} rows in {dt:.1f}s ({total / max(dt, 1e-9):.0f} rows/s)")

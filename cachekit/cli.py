@@ -1,7 +1,10 @@
 """The ``cachekit`` command: one subcommand per stage, each a thin wrapper over a library function.
 
-Exit codes: 0 success; 1 a check ran and found a difference (verify, diff); 2 unusable input or
-usage (a clear one-line error; ``--debug`` shows the traceback); 130 interrupted.
+Exit codes (``cachekit.errors.EXIT_*``): 0 success; 1 a check ran and found a difference (verify,
+diff); 2 unusable input or usage (a clear one-line error; ``--debug`` shows the traceback); 70 an
+internal error (an uncaught exception: one line and a hint to rerun with ``--debug``); 74 an I/O
+failure (disk full, permission denied, network), naming the path; 130 interrupted; 141 the output
+pipe was closed by its reader (quiet).
 """
 
 from __future__ import annotations
@@ -257,22 +260,51 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
+    """Entry point; returns the exit code (see the module docstring, and ``cachekit.errors``)."""
     args = _parser().parse_args(argv)
-    from .errors import CachekitError
+    from . import errors as E
 
     try:
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # a closed pipe must fail here, inside the handler, not at interpreter exit
+        return code
     except KeyboardInterrupt:
         print("cachekit: interrupted", file=sys.stderr)
-        return 130
-    except CachekitError as e:
+        return E.EXIT_INTERRUPTED
+    except BrokenPipeError:
+        _drop_stdout()
+        return E.EXIT_PIPE
+    except E.CachekitError as e:
         if args.debug:
             raise
         print(f"cachekit {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
-    except (OSError, ValueError) as e:  # e.g. an unreadable path: still one line, still exit 2
-        if args.debug:
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, ValueError) as e:
+        if args.debug:  # a path that is not there, or a value that is wrong: unusable input
             raise
         print(f"cachekit {args.command}: error: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+        return E.EXIT_USAGE
+    except OSError as e:  # disk full, permission denied, I/O error, network: not the input's fault
+        if args.debug:
+            raise
+        from .store import describe_os_error
+
+        print(f"cachekit {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        return E.EXIT_IO
+    except Exception as e:  # a bug: say so in one line, the traceback is one flag away
+        if args.debug:
+            raise
+        print(f"cachekit {args.command}: internal error: {type(e).__name__}: {e} "
+              f"(a bug in cachekit; rerun with 'cachekit --debug {args.command} ...' for the traceback)", file=sys.stderr)
+        return E.EXIT_INTERNAL
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush of a closed pipe stays quiet."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (tests capture into StringIO)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)

@@ -2,13 +2,31 @@
 
 Each error also inherits the built-in a caller would naturally catch (``FileNotFoundError`` for a
 missing cache, ``ValueError`` for bad input), so generic handlers keep working. The CLI turns any
-``CachekitError`` into one readable line and an exit code: ``exit_code`` says which (2 for unusable
-input, 1 for a check that ran and found a difference).
+``CachekitError`` into one readable line and an exit code: ``exit_code`` says which. The codes
+(``EXIT_*`` below; sysexits.h's values for the I/O and internal failures, so scripts and
+supervisors that know those read them right):
+
+====  =========================================================================================
+0     success
+1     a check ran and found a difference (``verify``, ``diff``, ``verify --recompute``)
+2     unusable input or usage: bad flags, a dataset or cache that cannot be used as given
+70    internal error: an uncaught exception, a bug in cachekit (rerun with ``--debug``)
+74    I/O failure: disk full, permission denied, the network or a remote server failing
+130   interrupted (Ctrl-C)
+141   the reader of the output went away (``cachekit info X | head``): quiet, as for SIGPIPE
+====  =========================================================================================
 """
 
 from __future__ import annotations
 
 __all__ = [
+    "EXIT_DIFFERENT",
+    "EXIT_INTERNAL",
+    "EXIT_INTERRUPTED",
+    "EXIT_IO",
+    "EXIT_OK",
+    "EXIT_PIPE",
+    "EXIT_USAGE",
     "BackwardCompatibilityError",
     "CacheExistsError",
     "CacheNotFoundError",
@@ -23,15 +41,25 @@ __all__ = [
     "RemoteError",
     "ResumeMismatchError",
     "ShapeError",
+    "StorageError",
     "TeacherError",
     "UnknownArrayError",
 ]
 
 
+EXIT_OK = 0
+EXIT_DIFFERENT = 1
+EXIT_USAGE = 2
+EXIT_INTERNAL = 70  # sysexits EX_SOFTWARE
+EXIT_IO = 74  # sysexits EX_IOERR
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports it
+EXIT_PIPE = 141  # 128 + SIGPIPE, as a shell reports a process killed by it
+
+
 class CachekitError(Exception):
     """Base of every error cachekit raises on purpose."""
 
-    exit_code: int = 2
+    exit_code: int = EXIT_USAGE
 
 
 class CacheNotFoundError(CachekitError, FileNotFoundError):
@@ -64,7 +92,18 @@ class IncompleteCacheError(CachekitError, RuntimeError):
 
 class RemoteError(CachekitError, ConnectionError):
     """A remote cache could not be read: the server refused (401, 403, 4xx) or kept failing (connection
-    errors, 5xx, truncated bodies) through every retry. The message names the object and the attempts."""
+    errors, 5xx, truncated bodies) through every retry. The message names the object and the attempts.
+    An I/O failure (exit 74): the cache may be fine, the way to it is not."""
+
+    exit_code = EXIT_IO
+
+
+class StorageError(CachekitError, OSError):
+    """Reading or writing storage failed for a reason outside the input: disk full, permission
+    denied, an I/O error. The message names the path (and, for a full disk, how many bytes were
+    needed and how many are free). Exit 74."""
+
+    exit_code = EXIT_IO
 
 
 class ResumeMismatchError(CachekitError, ValueError):
@@ -105,7 +144,7 @@ class ChecksumError(CachekitError, OSError):
     Carries the array, shard and row where the mismatch was found and both digests.
     """
 
-    exit_code = 1
+    exit_code = EXIT_DIFFERENT
 
     def __init__(
         self,

@@ -45,6 +45,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 from .dataset import CacheDataset, ReadStats, _Delivery, collate
 from .errors import CachekitError
 from .sampler import CacheSampler
+from .workers import WorkerInit
 
 __all__ = ["CacheLoader"]
 
@@ -224,6 +225,8 @@ class CacheLoader(DataLoader):
         self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
         kwargs.setdefault("collate_fn", collate)
         kwargs.setdefault("persistent_workers", num_workers > 0)
+        if num_workers > 0:  # workers exit when this process dies, even by SIGKILL (cachekit.workers)
+            kwargs["worker_init_fn"] = WorkerInit(kwargs.get("worker_init_fn"))
         super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
         self.dataset.deliver_errors = self.collate_fn is collate  # type: ignore[attr-defined]
         self._slots: _Slots | None = None  # kept from pass to pass with persistent workers

@@ -10,9 +10,10 @@ run: it opens the LeRobotDataset lazily in each worker, decodes one row and call
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,11 @@ import xxhash
 from .errors import DatasetError
 from .teachers.base import SourceRow, Teacher
 
-__all__ = ["DEFAULT_KEYS", "PreparedRows", "Source", "open_source", "parse_key_overrides"]
+__all__ = ["DEFAULT_KEYS", "VIDEO_BACKENDS", "PreparedRows", "Source", "check_video_backend", "hub_offline", "open_source",
+           "parse_key_overrides"]
+
+#: The video backends lerobot 0.6 decodes with (its "video_reader" is a deprecated alias of pyav).
+VIDEO_BACKENDS = ("torchcodec", "pyav")
 
 #: Candidate dataset keys per role, tried in order (HuggingFaceVLA/libero, IPEC-COMMUNITY ports,
 #: physical-intelligence/libero, and generic lerobot names).
@@ -91,13 +96,134 @@ class Source:
         return state
 
 
+@contextlib.contextmanager
+def hub_offline() -> Iterator[None]:
+    """Make every Hugging Face Hub request fail inside the block (``HF_HUB_OFFLINE`` semantics).
+
+    lerobot falls back to the Hub whenever a local file is missing or unreadable (``list_repo_refs``,
+    ``snapshot_download``); builds promise never to download. huggingface_hub and datasets read
+    their offline flags at request time from module constants (set from ``HF_HUB_OFFLINE`` at
+    import), so this sets those constants for the block and restores them, leaving the process's
+    environment alone. Not thread-safe against another thread that wants the Hub meanwhile.
+    """
+    import datasets.config
+    import huggingface_hub.constants as hub
+
+    saved = hub.HF_HUB_OFFLINE, datasets.config.HF_HUB_OFFLINE
+    hub.HF_HUB_OFFLINE = datasets.config.HF_HUB_OFFLINE = True
+    try:
+        yield
+    finally:
+        hub.HF_HUB_OFFLINE, datasets.config.HF_HUB_OFFLINE = saved
+
+
+def check_video_backend(name: str | None) -> None:
+    """DatasetError unless ``name`` (None: cachekit's default) is a backend lerobot can decode with here."""
+    if name is None:
+        return
+    import importlib.util
+
+    if name not in VIDEO_BACKENDS:
+        raise DatasetError(f"--video-backend {name!r}: unknown; lerobot decodes with {' or '.join(VIDEO_BACKENDS)}")
+    missing = [m for m in (("torchcodec",) if name == "torchcodec" else ("av",)) if importlib.util.find_spec(m) is None]
+    if missing:
+        raise DatasetError(f"--video-backend {name}: the {missing[0]} package is not installed")
+    if name == "torchcodec":
+        import ctypes.util
+
+        if not ctypes.util.find_library("avutil"):
+            raise DatasetError("--video-backend torchcodec needs a system FFmpeg (libavutil not found); use pyav")
+
+
 def _open_lerobot(repo_id: str, root: str | None, revision: str | None, episodes: list[int] | None, action_key: str,
                   horizon: int, fps: float, video_backend: str | None) -> Any:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     delta = {action_key: [k / fps for k in range(horizon)]}
-    return LeRobotDataset(repo_id, root=root, revision=revision, episodes=episodes, delta_timestamps=delta,
-                          return_uint8=True, video_backend=video_backend)
+    try:
+        with hub_offline():
+            return LeRobotDataset(repo_id, root=root, revision=revision, episodes=episodes, delta_timestamps=delta,
+                                  return_uint8=True, video_backend=video_backend)
+    except Exception as e:  # a damaged parquet: datasets' DatasetGenerationError, pyarrow's ArrowInvalid, ...
+        raise _unreadable(Path(root or "."), "data", e) from None
+
+
+def _unreadable(root: Path, sub: str, e: BaseException) -> DatasetError:
+    """The DatasetError for lerobot failing to load ``root/sub``: names the first parquet file there
+    that pyarrow cannot read (and the episodes it holds), or says lerobot wanted the Hub."""
+    import pyarrow.parquet as pq
+
+    if _is_offline_refusal(e):
+        return DatasetError(f"{root} is not a complete LeRobot v3 dataset: lerobot asked the Hugging Face Hub for missing "
+                            f"files under {sub}/ (builds never download): {_first_line(e)}")
+    for path in sorted((root / sub).glob("**/*.parquet")):
+        try:
+            table = pq.read_table(path)
+        except Exception as bad:
+            rel = path.relative_to(root)
+            held = _episodes_in(root, rel) if sub == "data" else None
+            eps = f" (episodes {held[0]}-{held[-1]}, all frames)" if held else ""
+            return DatasetError(f"dataset {root}: {rel}{eps} is unreadable ({type(bad).__name__}: {_first_line(bad)})")
+        if "episode_index" in table.column_names and sub == "data":
+            with contextlib.suppress(Exception):
+                table.column("episode_index").to_numpy()  # decodes the column: damage inside pages shows here
+    return DatasetError(f"dataset {root}: lerobot cannot load {sub}/ ({type(e).__name__}: {_first_line(e)})")
+
+
+def _episodes_in(root: Path, rel: Path) -> list[int] | None:
+    """Episodes whose frames the data file ``rel`` holds, from meta/episodes (None if unknown)."""
+    import pyarrow.parquet as pq
+
+    try:
+        chunk, file = (int(p.split("-")[1].split(".")[0]) for p in rel.parts[-2:])
+        out = []
+        for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+            t = pq.read_table(path, columns=["episode_index", "data/chunk_index", "data/file_index"]).to_pydict()
+            out += [e for e, c, f in zip(t["episode_index"], t["data/chunk_index"], t["data/file_index"], strict=True)
+                    if c == chunk and f == file]
+        return sorted(out) or None
+    except Exception:
+        return None
+
+
+def _is_offline_refusal(e: BaseException) -> bool:
+    seen: BaseException | None = e
+    while seen is not None:
+        if type(seen).__name__ in ("OfflineModeIsEnabled", "LocalEntryNotFoundError", "HfHubHTTPError", "ConnectError"):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _check_layout(root: Path, info: dict[str, Any]) -> None:
+    """The files lerobot loads metadata from must be here: it would fetch a missing one from the Hub."""
+    from lerobot.datasets.utils import DEFAULT_TASKS_PATH, EPISODES_DIR
+
+    missing = []
+    if int(info.get("total_tasks", 1) or 0) > 0 and not (root / DEFAULT_TASKS_PATH).is_file():
+        missing.append(DEFAULT_TASKS_PATH)
+    if int(info.get("total_episodes", 1) or 0) > 0 and not any((root / EPISODES_DIR).glob("*/*.parquet")):
+        missing.append(f"{EPISODES_DIR}/chunk-*/file-*.parquet (episode metadata)")
+    if missing:
+        raise DatasetError(f"{root} is not a complete LeRobot v3 dataset: missing {', '.join(missing)}")
+
+
+def _check_files(root: Path, meta: Any, chosen: Sequence[int], info: dict[str, Any]) -> None:
+    """Every data and video file of the chosen episodes must be here (lerobot would download it)."""
+    want = int(info.get("total_episodes", len(meta.episodes)) or 0)
+    if len(meta.episodes) < want:
+        raise DatasetError(f"{root} is not a complete LeRobot v3 dataset: meta/episodes/ describes {len(meta.episodes)} "
+                           f"of the {want} episodes meta/info.json counts (a missing meta/episodes/*.parquet file?)")
+    for ep in chosen:
+        paths = [meta.get_data_file_path(ep)] + [meta.get_video_file_path(ep, k) for k in meta.video_keys]
+        for rel in paths:
+            if not (root / rel).is_file():
+                raise DatasetError(f"{root} is not a complete LeRobot v3 dataset: missing {rel} (episode {ep})")
 
 
 def _find_root(dataset: str, root: str | None) -> tuple[str, Path]:
@@ -161,14 +287,21 @@ def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_
     if problems:
         raise DatasetError(f"dataset {root_path}: " + "; ".join(problems))
 
+    check_video_backend(video_backend)
+    _check_layout(root_path, info)
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    meta = LeRobotDatasetMetadata(repo_id, root=root_path, revision=revision)
+    try:
+        with hub_offline():
+            meta = LeRobotDatasetMetadata(repo_id, root=root_path, revision=revision)
+    except Exception as e:  # a damaged meta/*.parquet or info.json lerobot refuses
+        raise _unreadable(root_path, "meta", e) from None
     lengths = {int(e): int(n) for e, n in zip(meta.episodes["episode_index"], meta.episodes["length"], strict=True)}
     chosen = episodes if episodes is not None else sorted(lengths)
     unknown = [e for e in chosen if e not in lengths]
     if unknown:
         raise DatasetError(f"dataset {root_path} has no episodes {unknown[:5]} (it has {len(lengths)})")
+    _check_files(root_path, meta, chosen, info)
     empty = [e for e in chosen if lengths[e] == 0]
     if empty:
         raise DatasetError(f"dataset {root_path}: episodes {empty[:5]} are empty (0 frames)")
@@ -215,7 +348,12 @@ class PreparedRows(torch.utils.data.Dataset):
         return self.source.rows
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        item = self.source.dataset()[i]
+        try:
+            item = self.source.dataset()[i]
+        except DatasetError:
+            raise
+        except Exception as e:  # a truncated video, a damaged parquet page: name episode, frame and file
+            raise self._row_error(i, e) from None
         km = self.source.key_map
         images = {}
         for cam in self.teacher.spec.cameras:
@@ -244,6 +382,35 @@ class PreparedRows(torch.utils.data.Dataset):
         h.update(row.task.encode())
         out["_source_digest"] = np.uint64(h.intdigest())
         return out
+
+
+    def _row_error(self, i: int, e: Exception) -> DatasetError:
+        """One line for row ``i`` failing to load: its episode, frame and the file that fails alone."""
+        ds = self.source.dataset()
+        root = Path(self.source.root or ".")
+        where, culprit = f"row {i}", None
+        try:
+            row = ds.hf_dataset[i]
+            ep, frame, ts = int(row["episode_index"]), int(row["frame_index"]), float(row["timestamp"])
+            where = f"episode {ep}, frame {frame}"
+            culprit = _failing_video(ds, ep, ts) or str(ds.meta.get_data_file_path(ep))
+        except Exception:  # the parquet row itself is unreadable: name the data files
+            culprit = culprit or "data/ (parquet)"
+        return DatasetError(f"dataset {root}: cannot read {where} from {culprit}: {type(e).__name__}: {_first_line(e)}")
+
+
+def _failing_video(ds: Any, ep: int, ts: float) -> str | None:
+    """The first of episode ``ep``'s video files that fails to decode the frame at ``ts`` on its own."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    for key in ds.meta.video_keys:
+        rel = ds.meta.get_video_file_path(ep, key)
+        start = float(ds.meta.episodes[ep][f"videos/{key}/from_timestamp"])
+        try:
+            decode_video_frames(Path(ds.root) / rel, [start + ts], ds.tolerance_s, ds._video_backend, return_uint8=True)
+        except Exception:
+            return str(rel)
+    return None
 
 
 def collate_rows(rows: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

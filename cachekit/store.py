@@ -14,8 +14,11 @@ cachekit's :class:`~cachekit.remote.RemoteStore` (whole-shard prefetch, retries,
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +33,7 @@ from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
 from . import dtypes as _dtypes  # noqa: F401  (registers bfloat16 with zarr)
-from .errors import CacheNotFoundError
+from .errors import CacheNotFoundError, StorageError
 from .remote import RemoteStore
 from .schemas import ArraySpec, CodecSpec
 
@@ -39,11 +42,18 @@ __all__ = [
     "JOURNAL_PREFIX",
     "ObjectStore",
     "create_content_array",
+    "describe_os_error",
+    "expected_keys",
+    "format_bytes",
+    "free_bytes",
+    "is_temporary",
     "is_url",
     "iter_shards",
     "read_root_attributes",
     "open_store",
     "shard_key",
+    "storage_error",
+    "stray_keys",
     "zarr_compressors",
 ]
 
@@ -51,6 +61,61 @@ CHECKSUM_ARRAY = "checksums/rows"
 JOURNAL_PREFIX = "_journal/"
 MANIFEST_KEY = "cachekit"
 _PROTO = default_buffer_prototype()
+#: zarr's LocalStore writes ``path.with_suffix(".<uuid4 hex>.partial")`` and renames it into place;
+#: one left behind is a torn write, never content.
+_TEMPORARY = re.compile(r"\.[0-9a-f]{32}\.partial$")
+
+
+def is_temporary(key: str) -> bool:
+    """True for the temporary file of an atomic write (``*.<32 hex>.partial``): never content."""
+    return bool(_TEMPORARY.search(key))
+
+
+def format_bytes(n: float | None) -> str:
+    """``1.23 GB (1,234,567,890 bytes)``: readable and exact."""
+    if n is None:
+        return "unknown"
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if abs(n) >= size:
+            return f"{n / size:.2f} {unit} ({int(n):,} bytes)"
+    return f"{int(n):,} bytes"
+
+
+def free_bytes(path: str | os.PathLike[str]) -> int | None:
+    """Free bytes (for an unprivileged writer) on the file system holding ``path`` or its nearest
+    existing parent; None for URLs and paths that cannot be examined."""
+    if is_url(path):
+        return None
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return int(shutil.disk_usage(p).free)
+    except OSError:
+        return None
+
+
+def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None) -> str:
+    """One line for an I/O failure: what failed, on which path, and for a full disk the sizes."""
+    where = str(e.filename) if getattr(e, "filename", None) else (str(path) if path is not None else None)
+    at = f" {where}" if where else ""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = free_bytes(where) if where else None
+        need = f"{format_bytes(needed)} needed, " if needed is not None else ""
+        return f"disk full writing{at}: {need}{format_bytes(free)} free there (free space, or build into another path)"
+    if e.errno in (errno.EACCES, errno.EPERM):
+        return f"permission denied:{at or ' (no path given)'}"
+    if e.errno == errno.EROFS:
+        return f"read-only file system:{at}"
+    reason = e.strerror or str(e) or type(e).__name__
+    return f"{reason}:{at}" if where else f"{type(e).__name__}: {reason}"
+
+
+def storage_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None) -> StorageError:
+    """The :class:`StorageError` (exit 74) for an ``OSError`` met while reading or writing ``path``."""
+    err = StorageError(describe_os_error(e, path, needed=needed))
+    err.errno, err.filename = e.errno, e.filename or (str(path) if path is not None else None)
+    return err
 
 
 def is_url(location: str | os.PathLike[str]) -> bool:
@@ -224,6 +289,30 @@ def read_root_attributes(objects: ObjectStore, location: str) -> dict[str, Any]:
     if doc.get("node_type") != "group" or doc.get("zarr_format") != 3:
         raise CacheNotFoundError(f"no cache at {location}: zarr.json is not a Zarr v3 group")
     return doc.get("attributes") or {}
+
+
+def expected_keys(manifest: Any) -> set[str]:
+    """Every object a complete cache is made of: the root zarr.json, every metadata document the
+    manifest lists, and the shard objects of every array (the row digests included)."""
+    keys = {"zarr.json", *manifest.metadata_digests}
+    arrays = [(a.name, len(a.row_shape)) for a in manifest.arrays] + [(CHECKSUM_ARRAY, 1)]
+    for name, ndim in arrays:
+        keys.update(shard_key(name, ndim, s) for s in range(manifest.num_shards))
+    return keys
+
+
+def stray_keys(objects: ObjectStore, manifest: Any) -> list[str]:
+    """Objects in a complete cache that are no part of it: a journal left by a crash after sealing,
+    torn temporary files (``*.partial``), anything else put there. Empty for stores that cannot list."""
+    try:
+        present = objects.list_prefix("")
+    except (NotImplementedError, OSError):
+        return []
+    known = expected_keys(manifest)
+    # caches sealed before metadata digests were recorded: their metadata documents are theirs too
+    legacy = not manifest.metadata_digests
+    return [k for k in present if k not in known
+            and not (legacy and k.endswith("zarr.json") and not k.startswith(JOURNAL_PREFIX) and not is_temporary(k))]
 
 
 def iter_shards(rows: int, shard_rows: int) -> Iterator[tuple[int, int, int]]:

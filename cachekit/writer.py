@@ -30,7 +30,7 @@ import xxhash
 import zarr
 
 from . import dtypes
-from .errors import CacheExistsError, IncompleteCacheError, ShapeError, UnknownArrayError
+from .errors import CacheExistsError, IncompleteCacheError, ShapeError, StorageError, UnknownArrayError
 from .fingerprint import (
     array_fingerprint,
     cache_fingerprint,
@@ -46,16 +46,25 @@ from .store import (
     MANIFEST_KEY,
     ObjectStore,
     create_content_array,
+    is_temporary,
     iter_shards,
     open_store,
     read_root_attributes,
+    shard_key,
+    storage_error,
 )
 
-__all__ = ["CacheWriter", "write_manifest"]
+__all__ = ["CacheWriter", "remove_leftovers", "row_bytes", "write_manifest"]
 
 
 def _journal_key(shard: int) -> str:
     return f"{JOURNAL_PREFIX}shard-{shard:06d}.json"
+
+
+def row_bytes(arrays: Sequence[ArraySpec]) -> int:
+    """Logical bytes of one row of every array of a cache, its row digests included."""
+    n = sum(int(np.prod(a.row_shape, dtype=np.int64)) * dtypes.numpy_dtype(a.dtype).itemsize for a in arrays)
+    return n + 8 * len(arrays)
 
 
 def manifest_digest(manifest: Manifest) -> str:
@@ -93,6 +102,19 @@ def first_non_finite_row(arr: np.ndarray) -> int | None:
         if hit.size:
             return int((b + hit[0]) // per_row)
     return None
+
+
+def remove_leftovers(objects: ObjectStore, *, journal: bool) -> list[str]:
+    """Delete what a crashed build left that no record owns: torn temporary files (``*.partial``) and,
+    with ``journal=True`` (a sealed cache: the manifest owns everything now), the journal. Returns
+    the keys removed."""
+    keys = objects.list_prefix("")
+    gone = [k for k in keys if is_temporary(k) or (journal and k.startswith(JOURNAL_PREFIX))]
+    for k in gone:
+        objects.delete(k)
+    if journal and any(k.startswith(JOURNAL_PREFIX) for k in gone):
+        objects.delete_dir(JOURNAL_PREFIX.rstrip("/"))
+    return gone
 
 
 def _create_arrays(store: Any, objects: ObjectStore, manifest: Manifest) -> None:
@@ -168,7 +190,10 @@ class CacheWriter:
         """Reopen a cache that is still ``building`` (to resume, or as one of several writers).
 
         ``repair=True`` (one process only, before the others open) also creates array metadata a
-        crash during :meth:`create` left unwritten.
+        crash during :meth:`create` left unwritten, and removes what the journal does not own: torn
+        temporary files and the stored objects of every uncommitted shard (a shard in flight when
+        the build died; it is rewritten whole, and an all-zero rewrite stores no object that would
+        replace the stale one).
         """
         from .reader import parse_manifest  # the reader owns version checks
 
@@ -179,7 +204,14 @@ class CacheWriter:
             raise CacheExistsError(f"cache {location} is already complete; nothing to resume")
         if repair:
             _create_arrays(store, objects, manifest)
-        return cls(location, manifest, storage_options=storage_options, threads=threads)
+        writer = cls(location, manifest, storage_options=storage_options, threads=threads)
+        if repair:
+            remove_leftovers(objects, journal=False)
+            arrays = [(a.name, len(a.row_shape)) for a in manifest.arrays] + [(CHECKSUM_ARRAY, 1)]
+            for shard in writer.pending_shards():
+                for name, ndim in arrays:
+                    objects.delete(shard_key(name, ndim, shard))
+        return writer
 
     # -- shards -----------------------------------------------------------------------------------
 
@@ -243,6 +275,21 @@ class CacheWriter:
 
     def _write(self, shard: int, data: dict[str, np.ndarray], source_digest: str) -> ShardRecord:
         self._check_finite(shard, data)  # on the writer's thread: the producer does not wait for it
+        try:
+            return self._store_shard(shard, data, source_digest)
+        except OSError as e:  # disk full, permission denied, I/O error: one line naming path and sizes
+            if isinstance(e, StorageError) or not e.errno:
+                raise
+            raise storage_error(e, self.location, needed=self.pending_bytes()) from e
+
+    def pending_bytes(self) -> int:
+        """Logical bytes of the shards not yet committed: an upper bound of the space the rest of
+        the build stores (the codecs only shrink; their worst-case growth is a few bytes per chunk)."""
+        done = self.committed()
+        rows = sum(stop - start for i, start, stop in iter_shards(self.manifest.rows, self.manifest.shard_rows) if i not in done)
+        return rows * row_bytes(self.manifest.arrays)
+
+    def _store_shard(self, shard: int, data: dict[str, np.ndarray], source_digest: str) -> ShardRecord:
         start, stop = self.shard_range(shard)
         digests = np.stack([row_digests(data[a.name]) for a in self.manifest.arrays], axis=1)
         for spec in self.manifest.arrays:
@@ -305,6 +352,7 @@ class CacheWriter:
             update={"source_digest": combine_hex(r.source_digest for r in shards)}
         )
         provenance = self.manifest.provenance.model_copy(update={"dataset": dataset})
+        remove_leftovers(self._objects, journal=False)  # torn writes of shards rewritten since: never sealed in
         # Every metadata document but the root's (which holds this manifest): arrays and groups.
         meta_digests = {
             key: xxhash.xxh3_128_hexdigest(self._objects.get(key) or b"")

@@ -375,7 +375,15 @@ def _route(app: FastAPI, path: str, endpoint: Any, *, head_in_schema: bool = Fal
 
 
 def app_from_env() -> FastAPI:
-    """uvicorn's factory for worker processes: the configuration comes from ``CACHEKIT_SERVE_*``."""
+    """uvicorn's factory for worker processes: the configuration comes from ``CACHEKIT_SERVE_*``.
+
+    A worker exits when the supervisor that spawned it dies, even by SIGKILL (it would otherwise
+    keep serving the shared port unsupervised): :func:`cachekit.workers.die_with_parent`.
+    """
+    from ..workers import PARENT_ENV, die_with_parent
+
+    if os.environ.get(PARENT_ENV):
+        die_with_parent(int(os.environ[PARENT_ENV]))
     return create_app(ServerConfig.from_env())
 
 
@@ -420,5 +428,8 @@ def serve(config: ServerConfig) -> None:
     # Worker processes are spawned and import the app by name; they read the configuration, and
     # prometheus_client its multiprocess directory, from the environment they inherit from here.
     os.environ.update(config.to_env())
+    from ..workers import PARENT_ENV
+
+    os.environ[PARENT_ENV] = str(os.getpid())  # the workers' supervisor: they die with it
     with workers_directory():
         uvicorn.run("cachekit.server.app:app_from_env", factory=True, workers=config.workers, **common)

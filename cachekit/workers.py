@@ -1,0 +1,82 @@
+"""Worker processes that never outlive their parent.
+
+A build, a :class:`~cachekit.loader.CacheLoader` and ``cachekit serve --workers N`` start worker
+processes (DataLoader workers, uvicorn's workers). When their parent is killed with SIGKILL (OOM
+killer, a scheduler's hard limit, ``kill -9``) nobody tells them: torch's own watchdog notices only
+between batches and a worker then blocks on a full result pipe nobody reads, so orphans were seen
+alive 90 s later, each holding a decoder, file handles and memory, and keeping multiprocessing's
+resource tracker alive through the pipe they inherited.
+
+:func:`die_with_parent` asks the kernel to send SIGKILL to the calling process the moment its parent
+exits (Linux ``prctl(PR_SET_PDEATHSIG)``). Elsewhere (or if prctl fails) a daemon thread polls the
+parent's pid once a second and exits the process when it is gone. Either way a parent that died
+before the call is caught by comparing the parent pid with the one the parent recorded.
+
+One caveat of PR_SET_PDEATHSIG: "parent" is the *thread* that forked the worker. DataLoader and
+uvicorn start workers from the thread that iterates or serves, which lives as long as they are used.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["PARENT_ENV", "WorkerInit", "die_with_parent"]
+
+#: Environment variable through which a supervisor tells processes it spawns its pid.
+PARENT_ENV = "CACHEKIT_PARENT_PID"
+_PR_SET_PDEATHSIG = 1
+_POLL_S = 1.0
+
+
+def _prctl_pdeathsig(sig: int) -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _watch(parent: int) -> None:
+    while True:
+        time.sleep(_POLL_S)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """Make the calling process exit when its parent process ``parent`` (default: the current parent) dies.
+
+    Call it first thing in a worker. Idempotent; costs one system call (Linux) or one sleeping thread.
+    """
+    parent = os.getppid() if parent is None else int(parent)
+    if not _prctl_pdeathsig(signal.SIGKILL):
+        threading.Thread(target=_watch, args=(parent,), name="cachekit-parent-watch", daemon=True).start()
+    if os.getppid() != parent:  # the parent died before the kernel was told to watch it
+        os._exit(1)
+
+
+class WorkerInit:
+    """A DataLoader ``worker_init_fn`` that calls :func:`die_with_parent` and then the user's own.
+
+    Built in the parent, so it records the parent's pid (a worker whose parent died before it started
+    exits at once); picklable, for the ``spawn`` and ``forkserver`` start methods.
+    """
+
+    def __init__(self, then: Callable[[int], Any] | None = None):
+        self.parent = os.getpid()
+        self.then = then
+
+    def __call__(self, worker_id: int) -> None:
+        die_with_parent(self.parent)
+        if self.then is not None:
+            self.then(worker_id)
