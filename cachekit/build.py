@@ -264,8 +264,8 @@ def _check_space(out: str, needed: int) -> None:
         return
     free = free_bytes(out)
     if free is not None and free < needed:
-        raise StorageError(f"not enough space for {out}: the build needs up to {format_bytes(needed)} "
-                           f"(logical size, before compression), {format_bytes(free)} free there")
+        raise StorageError(f"not enough space for {out}: {format_bytes(free)} free there, the build needs up to "
+                           f"{format_bytes(needed)} (its logical size; compression only lowers it)")
 
 
 def _one_line(e: DatasetError) -> str:

@@ -71,9 +71,12 @@ def _episodes(text: str | None) -> list[int] | None:
     for part in text.split(","):
         lo, sep, hi = part.partition("-")
         try:
-            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+            first, last = (int(lo), int(hi)) if sep else (int(lo), int(lo))
         except ValueError:
             raise ConfigError(f"--episodes expects e.g. '0-9,12', got {text!r}") from None
+        if last < first:
+            raise ConfigError(f"--episodes: range {part!r} is reversed (did you mean {last}-{first}?)")
+        out += list(range(first, last + 1))
     return out
 
 
@@ -106,6 +109,9 @@ def cmd_verify(a: argparse.Namespace) -> int:
         return _recompute(a)
     rep = verify(a.cache, workers=a.workers)
     lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
+    if rep.strays:  # a warning: no reader or server returns them, but they take space and confuse copies
+        lines.append(f"warning: {len(rep.strays)} stray object(s) that are no part of the cache: {', '.join(rep.strays[:5])}"
+                     + (" ..." if len(rep.strays) > 5 else "") + " (a crashed build's leftovers: `cachekit build ... --resume` removes them)")
     status = "OK" if rep.ok else "FAILED"
     text = "\n".join([*lines, f"verify {status}: {rep.location}: {rep.shards} shards x {rep.arrays} arrays, "
                       f"fingerprint {rep.recomputed_fingerprint or '(not recomputed)'}"

@@ -58,7 +58,7 @@ from torch.utils.data import Dataset, default_collate, get_worker_info
 
 from . import dtypes
 from .errors import CachekitError, ChecksumError, ConfigError, UnknownArrayError
-from .reader import CacheReader
+from .reader import CacheReader, row_indices
 from .sampler import TAG_SUBSET, PlannedBatch, SamplingLayout, permutation
 
 __all__ = ["CacheDataset", "CacheLoader", "ReadStats", "RowBatch", "collate"]
@@ -141,6 +141,8 @@ def _select(reader: CacheReader, arrays: Iterable[str] | str | None) -> list[str
         arrays = [arrays]
     out: list[str] = []
     for a in arrays:
+        if not isinstance(a, str):
+            raise ConfigError(f"arrays are selected by name or role (strings), got {a!r} ({type(a).__name__})")
         role = a.rstrip("/")
         if a in reader.specs:
             picked = [a]
@@ -250,11 +252,8 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         return sum(self._row_nbytes.values())
 
     def cache_rows_of(self, positions: Sequence[int] | np.ndarray) -> np.ndarray:
-        """Cache row of each dataset position."""
-        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
-        n = len(self)
-        if pos.size and (pos.min() < 0 or pos.max() >= n):
-            raise IndexError(f"dataset index outside 0..{n - 1}")
+        """Cache row of each dataset position (negative positions count from the end, as in a list)."""
+        pos = row_indices(positions, len(self), "dataset")
         return pos if self.row_index is None else self.row_index[pos]
 
     def sampling_layout(self) -> SamplingLayout:
@@ -279,9 +278,9 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
     # -- reads ------------------------------------------------------------------------------------
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        if not isinstance(index, int | np.integer):
+        if not isinstance(index, int | np.integer) or isinstance(index, bool | np.bool_):
             raise TypeError(f"CacheDataset indices are integers, got {type(index).__name__}")
-        return {k: v[0] for k, v in self.fetch([int(index)]).items()}
+        return {k: v[0] for k, v in self.fetch([index]).items()}
 
     def __getitems__(self, indices: Sequence[int]) -> RowBatch:
         """The rows at ``indices`` (dataset positions) as one batch; see the module docstring."""

@@ -101,9 +101,12 @@ class RemoteError(CachekitError, ConnectionError):
 class StorageError(CachekitError, OSError):
     """Reading or writing storage failed for a reason outside the input: disk full, permission
     denied, an I/O error. The message names the path (and, for a full disk, how many bytes were
-    needed and how many are free). Exit 74."""
+    needed and how many are free). Exit 74. ``errno`` and ``filename`` are those of the failure."""
 
     exit_code = EXIT_IO
+
+    def __str__(self) -> str:  # OSError would prefix "[Errno N]" once errno is set: keep the one line
+        return str(self.args[0]) if self.args else ""
 
 
 class ResumeMismatchError(CachekitError, ValueError):

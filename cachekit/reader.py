@@ -41,7 +41,33 @@ from .schemas import FORMAT_VERSION, MIN_FORMAT_VERSION, ArraySpec, Manifest
 from .shardio import ShardLayout, chunk_present, decode_chunk, fast_layout, parse_index
 from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, MANIFEST_KEY, ObjectStore, open_store, read_root_attributes, shard_key
 
-__all__ = ["CacheReader", "parse_manifest"]
+__all__ = ["CacheReader", "parse_manifest", "row_indices"]
+
+
+def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row") -> np.ndarray:
+    """``indices`` as int64 positions in ``0..n-1``; negative ones count from the end, as in a Python
+    sequence (``-1`` is the last). TypeError for anything but integers (floats, bools, None: a
+    ``1.7`` must not silently read row 1); IndexError, naming the index, for one outside ``-n..n-1``
+    (however large: no OverflowError)."""
+    idx = np.asarray(indices)
+    if idx.size == 0:
+        return np.empty(0, np.int64)
+    flat = idx.reshape(-1)
+    if idx.dtype.kind == "O":  # Python ints too large for int64, or mixed / non-numeric values
+        bad = [v for v in flat if isinstance(v, bool | np.bool_) or not isinstance(v, int | np.integer)]
+        if bad:
+            raise TypeError(f"{what} indices must be integers, got {bad[0]!r} ({type(bad[0]).__name__})")
+        out = next((int(v) for v in flat if not -n <= int(v) < n), None)
+        if out is not None:
+            raise IndexError(f"{what} index {out} outside 0..{n - 1} (or -{n}..-1 from the end)")
+        flat = flat.astype(np.int64)
+    elif idx.dtype.kind not in "iu":
+        raise TypeError(f"{what} indices must be integers, got {idx.dtype} values such as {flat[0]!r}")
+    lo, hi = int(flat.min()), int(flat.max())  # Python ints: uint64 values beyond int64 compare right
+    if lo < -n or hi >= n:
+        raise IndexError(f"{what} index {lo if lo < -n else hi} outside 0..{n - 1} (or -{n}..-1 from the end)")
+    flat = flat.astype(np.int64)
+    return np.where(flat < 0, flat + n, flat)
 
 
 def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
@@ -344,13 +370,12 @@ class CacheReader:
         return self.read_indices(np.arange(start, stop), names, torch=torch)
 
     def read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
-        """Rows at ``indices`` (any order, repeats allowed), each chunk read and decoded once."""
+        """Rows at ``indices`` (any order, repeats allowed, negative ones from the end), each chunk read
+        and decoded once. TypeError for non-integer indices, IndexError outside the cache."""
         return self._refetching(lambda: self._read_indices(indices, names, torch))
 
     def _read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < 0 or idx.max() >= self.rows):
-            raise IndexError(f"row index outside 0..{self.rows - 1}")
+        idx = row_indices(indices, self.rows)
         names = self._names(names)
         S = self.manifest.shard_rows
         by_shard: dict[int, list[int]] = defaultdict(list)

@@ -391,8 +391,8 @@ class CacheSampler(Sampler[list[int]]):
         All ranks of a DDP run consume the same number of batches, so a state saved on any rank
         restores every rank (``rank`` is recorded for information only).
         """
-        if not 0 <= batches_consumed <= len(self):
-            raise ConfigError(f"batches_consumed {batches_consumed} outside 0..{len(self)} (batches per epoch)")
+        if not _is_int(batches_consumed) or not 0 <= batches_consumed <= len(self):
+            raise ConfigError(f"batches_consumed {batches_consumed!r} is not an integer in 0..{len(self)} (batches per epoch)")
         return {"kind": STATE_KIND, "version": STATE_VERSION, **self._config(), "rank": self.rank, "epoch": self.epoch,
                 "batches_consumed": int(batches_consumed)}
 
@@ -422,7 +422,7 @@ class CacheSampler(Sampler[list[int]]):
         if problems:
             raise ResumeMismatchError("sampler state does not match this sampler: " + "; ".join(problems))
         epoch, k = state["epoch"], state["batches_consumed"]
-        if not isinstance(epoch, int) or not isinstance(k, int) or epoch < 0 or not 0 <= k <= len(self):
+        if not _is_int(epoch) or not _is_int(k) or epoch < 0 or not 0 <= k <= len(self):
             raise ConfigError(f"sampler state has epoch {epoch!r}, batches_consumed {k!r} (0..{len(self)} batches per epoch)")
         self.epoch, self._start = epoch, k
 
@@ -430,6 +430,11 @@ class CacheSampler(Sampler[list[int]]):
     def resume_offset(self) -> int:
         """Batches the next iteration skips (nonzero only after :meth:`load_state_dict`)."""
         return self._start
+
+
+def _is_int(v: Any) -> bool:
+    """An integer, and not a bool (``True`` is an ``int`` to Python, never a batch count)."""
+    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
 
 
 # -- shuffle quality ------------------------------------------------------------------------------

@@ -95,14 +95,16 @@ def free_bytes(path: str | os.PathLike[str]) -> int | None:
         return None
 
 
-def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None) -> str:
-    """One line for an I/O failure: what failed, on which path, and for a full disk the sizes."""
+def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None,
+                      what: str | None = None) -> str:
+    """One line for an I/O failure: what failed, on which path (``what``: e.g. the shard being
+    written), and for a full disk how many bytes were ``needed`` and how many are free."""
     where = str(e.filename) if getattr(e, "filename", None) else (str(path) if path is not None else None)
-    at = f" {where}" if where else ""
+    at = (f" {where}" if where else "") + (f" ({what})" if what else "")
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         free = free_bytes(where) if where else None
         need = f"{format_bytes(needed)} needed, " if needed is not None else ""
-        return f"disk full writing{at}: {need}{format_bytes(free)} free there (free space, or build into another path)"
+        return f"disk full writing{at}: {need}{format_bytes(free)} free there (free some, or write elsewhere)"
     if e.errno in (errno.EACCES, errno.EPERM):
         return f"permission denied:{at or ' (no path given)'}"
     if e.errno == errno.EROFS:
@@ -111,9 +113,10 @@ def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *,
     return f"{reason}:{at}" if where else f"{type(e).__name__}: {reason}"
 
 
-def storage_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None) -> StorageError:
+def storage_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None,
+                  what: str | None = None) -> StorageError:
     """The :class:`StorageError` (exit 74) for an ``OSError`` met while reading or writing ``path``."""
-    err = StorageError(describe_os_error(e, path, needed=needed))
+    err = StorageError(describe_os_error(e, path, needed=needed, what=what))
     err.errno, err.filename = e.errno, e.filename or (str(path) if path is not None else None)
     return err
 

@@ -21,6 +21,7 @@ import numpy as np
 from .errors import ChecksumError
 from .fingerprint import array_fingerprint, cache_fingerprint, row_digests, shard_fingerprint
 from .reader import CacheReader
+from .store import stray_keys
 
 __all__ = ["DiffReport", "Problem", "VerifyReport", "diff", "verify"]
 
@@ -46,10 +47,14 @@ class VerifyReport:
     shards: int
     arrays: int
     problems: list[Problem]
+    #: Objects in the store that are no part of the cache (a journal or torn ``*.partial`` temporary
+    #: left by a crash, a file put there): a warning, not a failure, since no reader or server ever
+    #: returns them as content; ``cachekit build --resume`` removes a build's leftovers.
+    strays: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        """True when every check held."""
+        """True when every check held (stray objects are warnings: see ``strays``)."""
         return not self.problems and self.fingerprint == self.recomputed_fingerprint
 
     def to_json(self) -> dict[str, Any]:
@@ -84,8 +89,15 @@ def _check_shard(reader: CacheReader, shard: int) -> tuple[list[Problem], dict[s
 
 
 def verify(location: str, *, workers: int = 2, storage_options: dict[str, Any] | None = None) -> VerifyReport:
-    """Check every shard of every array of the cache at ``location``; see the module docstring."""
+    """Check every shard of every array of the cache at ``location``; see the module docstring.
+    Also lists stray objects (``VerifyReport.strays``, a warning) where the store can be listed."""
     reader = CacheReader(location, storage_options=storage_options)  # manifest + metadata checks raise here
+    report = _verify(reader, location, workers, storage_options)
+    report.strays = stray_keys(reader.objects, reader.manifest)
+    return report
+
+
+def _verify(reader: CacheReader, location: str, workers: int, storage_options: dict[str, Any] | None) -> VerifyReport:
     problems: list[Problem] = []
     try:
         reader._check_metadata()

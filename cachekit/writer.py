@@ -280,7 +280,8 @@ class CacheWriter:
         except OSError as e:  # disk full, permission denied, I/O error: one line naming path and sizes
             if isinstance(e, StorageError) or not e.errno:
                 raise
-            raise storage_error(e, self.location, needed=self.pending_bytes()) from e
+            raise storage_error(e, self.location, needed=self.pending_bytes(), what=f"shard {shard}; the bytes needed are "
+                                "the rest of the cache's logical size") from e
 
     def pending_bytes(self) -> int:
         """Logical bytes of the shards not yet committed: an upper bound of the space the rest of

@@ -12,6 +12,10 @@ Two steps, both strict:
    on the way is read (the link itself lies inside the cache) and its target resolved *lexically*:
    a target outside the cache directory is refused before anything outside is looked at.
 
+Keys that name no part of a cache are refused as well, whatever is on disk: the build's journal
+(``_journal/...``, removed once the cache is sealed; one left by a crash is not content) and the
+temporary files of atomic writes (``*.<32 hex>.partial``: a torn object, never a stored one).
+
 A refusal is :class:`ObjectNotFound` (the server answers 404: for the client the object does not
 exist); a genuine I/O failure is an ``OSError`` (the server answers 5xx, never 404).
 """
@@ -23,6 +27,8 @@ import os
 import stat
 from dataclasses import dataclass
 from urllib.parse import unquote
+
+from ..store import JOURNAL_PREFIX, is_temporary
 
 __all__ = ["MAX_KEY_LENGTH", "ObjectNotFound", "OpenObject", "key_segments", "open_beneath", "split_target", "valid_name_segment"]
 
@@ -95,6 +101,8 @@ def key_segments(raw_key: str) -> list[str] | None:
         out.append(seg)
     if sum(len(s) + 1 for s in out) > MAX_KEY_LENGTH:
         return None
+    if out[0] == JOURNAL_PREFIX.rstrip("/") or is_temporary(out[-1]):
+        return None  # a build's journal or a torn temporary file: never content (module docstring)
     return out
 
 
@@ -152,6 +160,8 @@ def open_beneath(base: str, segments: list[str]) -> OpenObject:
                     target = norm[len(base.rstrip("/")) + 1:]
                 pending[:0] = target.split("/")
                 continue
+            if (len(stack) == 1 and seg == JOURNAL_PREFIX.rstrip("/")) or (not pending and is_temporary(seg)):
+                raise ObjectNotFound("not part of the cache")  # also when a link inside the cache leads here
             if pending:
                 if not stat.S_ISDIR(st.st_mode):
                     raise ObjectNotFound("no such object")
