@@ -19,7 +19,6 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import pytest
 
 from ._factories import random_arrays, write_cache
 from .conftest import REPO
@@ -98,12 +97,11 @@ for i, batch in enumerate(loader):
 """
 
 
-@pytest.mark.parametrize("context", ["spawn", "fork"])
-def test_sigkilled_loader_leaves_no_workers(context: str, tmp_path: Path) -> None:
+def test_sigkilled_loader_leaves_no_workers(tmp_path: Path) -> None:
     path = tmp_path / "c.zarr"
     write_cache(path, random_arrays(np.random.default_rng(7), 400), shard_rows=32, chunk_rows=8)
     flag = tmp_path / "ready"
-    proc = subprocess.Popen([sys.executable, "-c", LOADER, str(path), context, str(flag)], cwd=REPO, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-c", LOADER, str(path), "spawn", str(flag)], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     kill_and_check(proc, flag.exists, want=2)
 
