@@ -253,7 +253,7 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
 
     def cache_rows_of(self, positions: Sequence[int] | np.ndarray) -> np.ndarray:
         """Cache row of each dataset position (negative positions count from the end, as in a list)."""
-        pos = row_indices(positions, len(self), "dataset")
+        pos = row_indices(positions, len(self), "dataset", negative=True)
         return pos if self.row_index is None else self.row_index[pos]
 
     def sampling_layout(self) -> SamplingLayout:

@@ -225,8 +225,9 @@ class CacheLoader(DataLoader):
         self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
         kwargs.setdefault("collate_fn", collate)
         kwargs.setdefault("persistent_workers", num_workers > 0)
-        if num_workers > 0:  # workers exit when this process dies, even by SIGKILL (cachekit.workers)
-            kwargs["worker_init_fn"] = WorkerInit(kwargs.get("worker_init_fn"))
+        if num_workers > 0:  # workers exit when this process dies, even by SIGKILL (cachekit.workers); a
+            # polling watch, not the kernel's parent-death signal: any thread may start persistent workers
+            kwargs["worker_init_fn"] = WorkerInit(kwargs.get("worker_init_fn"), kernel=False)
         super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
         self.dataset.deliver_errors = self.collate_fn is collate  # type: ignore[attr-defined]
         self._slots: _Slots | None = None  # kept from pass to pass with persistent workers

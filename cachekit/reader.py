@@ -44,11 +44,11 @@ from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, MANIFEST_KEY, ObjectStore, op
 __all__ = ["CacheReader", "parse_manifest", "row_indices"]
 
 
-def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row") -> np.ndarray:
-    """``indices`` as int64 positions in ``0..n-1``; negative ones count from the end, as in a Python
-    sequence (``-1`` is the last). TypeError for anything but integers (floats, bools, None: a
-    ``1.7`` must not silently read row 1); IndexError, naming the index, for one outside ``-n..n-1``
-    (however large: no OverflowError)."""
+def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", *, negative: bool = False) -> np.ndarray:
+    """``indices`` as int64 positions in ``0..n-1``. TypeError for anything but integers (floats,
+    bools, None: a ``1.7`` must not silently read row 1); IndexError, naming the index, for one
+    outside the range (however large: no OverflowError). ``negative=True``: negative indices count
+    from the end, as in a Python sequence (``-1`` is the last); otherwise they are refused by name."""
     idx = np.asarray(indices)
     if idx.size == 0:
         return np.empty(0, np.int64)
@@ -57,17 +57,20 @@ def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row") 
         bad = [v for v in flat if isinstance(v, bool | np.bool_) or not isinstance(v, int | np.integer)]
         if bad:
             raise TypeError(f"{what} indices must be integers, got {bad[0]!r} ({type(bad[0]).__name__})")
-        out = next((int(v) for v in flat if not -n <= int(v) < n), None)
-        if out is not None:
-            raise IndexError(f"{what} index {out} outside 0..{n - 1} (or -{n}..-1 from the end)")
-        flat = flat.astype(np.int64)
+        values = [int(v) for v in flat]
+        lo, hi = min(values), max(values)
     elif idx.dtype.kind not in "iu":
         raise TypeError(f"{what} indices must be integers, got {idx.dtype} values such as {flat[0]!r}")
-    lo, hi = int(flat.min()), int(flat.max())  # Python ints: uint64 values beyond int64 compare right
+    else:
+        lo, hi = int(flat.min()), int(flat.max())  # Python ints: uint64 values beyond int64 compare right
+    if lo < 0 and not negative:
+        raise IndexError(f"{what} index {lo} is negative: indices here count from 0 (0..{n - 1}); "
+                         "CacheDataset[i] also takes negative ones, counting from the end")
     if lo < -n or hi >= n:
-        raise IndexError(f"{what} index {lo if lo < -n else hi} outside 0..{n - 1} (or -{n}..-1 from the end)")
+        raise IndexError(f"{what} index {lo if lo < -n else hi} outside 0..{n - 1}"
+                         + (f" (or -{n}..-1 from the end)" if negative else ""))
     flat = flat.astype(np.int64)
-    return np.where(flat < 0, flat + n, flat)
+    return np.where(flat < 0, flat + n, flat) if lo < 0 else flat
 
 
 def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
@@ -370,8 +373,8 @@ class CacheReader:
         return self.read_indices(np.arange(start, stop), names, torch=torch)
 
     def read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
-        """Rows at ``indices`` (any order, repeats allowed, negative ones from the end), each chunk read
-        and decoded once. TypeError for non-integer indices, IndexError outside the cache."""
+        """Rows at ``indices`` (any order, repeats allowed), each chunk read and decoded once.
+        TypeError for non-integer indices, IndexError for negative ones or ones past the end."""
         return self._refetching(lambda: self._read_indices(indices, names, torch))
 
     def _read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:

@@ -8,12 +8,16 @@ alive 90 s later, each holding a decoder, file handles and memory, and keeping m
 resource tracker alive through the pipe they inherited.
 
 :func:`die_with_parent` asks the kernel to send SIGKILL to the calling process the moment its parent
-exits (Linux ``prctl(PR_SET_PDEATHSIG)``). Elsewhere (or if prctl fails) a daemon thread polls the
-parent's pid once a second and exits the process when it is gone. Either way a parent that died
-before the call is caught by comparing the parent pid with the one the parent recorded.
+exits (Linux ``prctl(PR_SET_PDEATHSIG)``), or, with ``kernel=False``, elsewhere, or if prctl fails,
+a daemon thread polls the parent's pid twice a second and exits the process when it is gone. Either
+way a parent that died before the call is caught by comparing the parent pid with the one the
+parent recorded.
 
-One caveat of PR_SET_PDEATHSIG: "parent" is the *thread* that forked the worker. DataLoader and
-uvicorn start workers from the thread that iterates or serves, which lives as long as they are used.
+Why not always the kernel's way: for PR_SET_PDEATHSIG the "parent" is the *thread* that forked the
+worker, so workers started from a thread that then ends would be killed although the process lives.
+The build and uvicorn start their workers from the main thread and use it; a
+:class:`~cachekit.loader.CacheLoader` (persistent workers, iterated from whatever thread the
+training code uses) takes the polling watch instead.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ __all__ = ["PARENT_ENV", "WorkerInit", "die_with_parent"]
 #: Environment variable through which a supervisor tells processes it spawns its pid.
 PARENT_ENV = "CACHEKIT_PARENT_PID"
 _PR_SET_PDEATHSIG = 1
-_POLL_S = 1.0
+_POLL_S = 0.5
 
 
 def _prctl_pdeathsig(sig: int) -> bool:
@@ -53,30 +57,34 @@ def _watch(parent: int) -> None:
             os._exit(1)
 
 
-def die_with_parent(parent: int | None = None) -> None:
+def die_with_parent(parent: int | None = None, *, kernel: bool = True) -> None:
     """Make the calling process exit when its parent process ``parent`` (default: the current parent) dies.
 
-    Call it first thing in a worker. Idempotent; costs one system call (Linux) or one sleeping thread.
+    Call it first thing in a worker. ``kernel=True``: the kernel kills it at once (Linux; only if the
+    thread that started it lives as long as the worker should, see the module docstring); otherwise,
+    or where that is unavailable, a thread checks every 0.5 s. Costs one system call or one sleeping thread.
     """
     parent = os.getppid() if parent is None else int(parent)
-    if not _prctl_pdeathsig(signal.SIGKILL):
+    if not (kernel and _prctl_pdeathsig(signal.SIGKILL)):
         threading.Thread(target=_watch, args=(parent,), name="cachekit-parent-watch", daemon=True).start()
     if os.getppid() != parent:  # the parent died before the kernel was told to watch it
         os._exit(1)
 
 
 class WorkerInit:
-    """A DataLoader ``worker_init_fn`` that calls :func:`die_with_parent` and then the user's own.
+    """A DataLoader ``worker_init_fn`` that calls :func:`die_with_parent` and then the user's own
+    (``kernel``: as for :func:`die_with_parent`).
 
     Built in the parent, so it records the parent's pid (a worker whose parent died before it started
     exits at once); picklable, for the ``spawn`` and ``forkserver`` start methods.
     """
 
-    def __init__(self, then: Callable[[int], Any] | None = None):
+    def __init__(self, then: Callable[[int], Any] | None = None, *, kernel: bool = True):
         self.parent = os.getpid()
         self.then = then
+        self.kernel = kernel
 
     def __call__(self, worker_id: int) -> None:
-        die_with_parent(self.parent)
+        die_with_parent(self.parent, kernel=self.kernel)
         if self.then is not None:
             self.then(worker_id)

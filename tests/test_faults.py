@@ -20,6 +20,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+import torch
 
 from cachekit.dataset import CacheDataset
 from cachekit.errors import EXIT_INTERNAL, EXIT_IO, EXIT_PIPE, ConfigError, StorageError
@@ -217,18 +218,22 @@ def test_indices_must_be_integers(cache: Path, data: dict[str, np.ndarray]) -> N
 def test_out_of_range_and_negative_indices(cache: Path, data: dict[str, np.ndarray]) -> None:
     reader = CacheReader(str(cache))
     ds = CacheDataset(cache, ["teacher/hidden"])
-    for big in (10**20, 2**63, ROWS, -ROWS - 1):
-        with pytest.raises(IndexError, match=str(big)):
+    for big in (10**20, 2**63, ROWS, -ROWS - 1, -(10**20)):
+        with pytest.raises(IndexError, match=f"index {big} "):
             ds[big]
-        with pytest.raises(IndexError, match=str(big)):
+        with pytest.raises(IndexError, match=f"index {big} "):
             reader.read_indices([big])
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match=f"index {2**64 - 1} outside"):
         reader.read_indices(np.array([2**64 - 1], dtype=np.uint64))
-    want = data["teacher/hidden"]
-    got = reader.read_indices([-1, -ROWS, 3])["teacher/hidden"]
-    np.testing.assert_array_equal(got.view(np.uint16), want[[ROWS - 1, 0, 3]].view(np.uint16))
-    last = ds[-1]["teacher/hidden"].view(dtype=__import__("torch").int16).numpy().view(np.uint16)
-    np.testing.assert_array_equal(last, want[ROWS - 1].view(np.uint16))
+    with pytest.raises(IndexError, match="index -1 is negative: indices here count from 0"):
+        reader.read_indices([3, -1])
+    want = data["teacher/hidden"].view(np.uint16)
+    # the Dataset is a Python sequence: negative positions count from the end
+    for pos, row in ((-1, ROWS - 1), (-ROWS, 0)):
+        got = ds[pos]["teacher/hidden"].view(torch.int16).numpy().view(np.uint16)
+        np.testing.assert_array_equal(got, want[row])
+    got = ds.fetch([-1, 2])["teacher/hidden"].view(torch.int16).numpy().view(np.uint16)
+    np.testing.assert_array_equal(got, want[[ROWS - 1, 2]])
 
 
 def test_sampler_state_rejects_bools(cache: Path) -> None:
