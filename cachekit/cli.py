@@ -111,7 +111,8 @@ def cmd_verify(a: argparse.Namespace) -> int:
     lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
     if rep.strays:  # a warning: no reader or server returns them, but they take space and confuse copies
         lines.append(f"warning: {len(rep.strays)} stray object(s) that are no part of the cache: {', '.join(rep.strays[:5])}"
-                     + (" ..." if len(rep.strays) > 5 else "") + " (a crashed build's leftovers: `cachekit build ... --resume` removes them)")
+                     + (" ..." if len(rep.strays) > 5 else "") + " (never read or served; `cachekit build ... --resume` removes "
+                     "a crashed build's journal and *.partial files)")
     status = "OK" if rep.ok else "FAILED"
     text = "\n".join([*lines, f"verify {status}: {rep.location}: {rep.shards} shards x {rep.arrays} arrays, "
                       f"fingerprint {rep.recomputed_fingerprint or '(not recomputed)'}"
