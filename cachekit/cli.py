@@ -296,7 +296,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         from .store import describe_os_error
 
-        print(f"cachekit {args.command}: error: {describe_os_error(e)}", file=sys.stderr)
+        # the command's output path, when the failing call did not name one (lerobot's writers do not)
+        print(f"cachekit {args.command}: error: {describe_os_error(e, getattr(args, 'out', None))}", file=sys.stderr)
         return E.EXIT_IO
     except Exception as e:  # a bug: say so in one line, the traceback is one flag away
         if args.debug:

@@ -103,8 +103,9 @@ def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *,
     at = (f" {where}" if where else "") + (f" ({what})" if what else "")
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         free = free_bytes(where) if where else None
-        need = f"{format_bytes(needed)} needed, " if needed is not None else ""
-        return f"disk full writing{at}: {need}{format_bytes(free)} free there (free some, or write elsewhere)"
+        sizes = [f"{format_bytes(needed)} needed"] if needed is not None else []
+        sizes += [f"{format_bytes(free)} free there"] if free is not None else []
+        return f"disk full writing{at}: {', '.join(sizes) or 'no space left on device'} (free some, or write elsewhere)"
     if e.errno in (errno.EACCES, errno.EPERM):
         return f"permission denied:{at or ' (no path given)'}"
     if e.errno == errno.EROFS:
