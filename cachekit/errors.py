@@ -93,9 +93,16 @@ class IncompleteCacheError(CachekitError, RuntimeError):
 class RemoteError(CachekitError, ConnectionError):
     """A remote cache could not be read: the server refused (401, 403, 4xx) or kept failing (connection
     errors, 5xx, truncated bodies) through every retry. The message names the object and the attempts.
-    An I/O failure (exit 74): the cache may be fine, the way to it is not."""
+    Failing through every retry is an I/O failure (exit 74: the cache may be fine, the way to it is
+    not); a refusal (a missing or refused token, another 4xx, an untrusted certificate) is the
+    caller's to fix: ``usage=True``, exit 2."""
 
     exit_code = EXIT_IO
+
+    def __init__(self, message: str, *, usage: bool = False):
+        super().__init__(message)
+        if usage:
+            self.exit_code = EXIT_USAGE
 
 
 class StorageError(CachekitError, OSError):

@@ -380,7 +380,7 @@ class RemoteStore(Store):
                 if isinstance(e, ssl.SSLCertVerificationError):  # no retry will make it trusted
                     hint = "" if e.verify_code == 62 else "; set SSL_CERT_FILE to a CA bundle that signs it"  # 62: wrong host
                     raise _final(RemoteError(f"{self.url}: the server's TLS certificate is not trusted "
-                                             f"({e.verify_message}){hint}"), 1) from None
+                                             f"({e.verify_message}){hint}", usage=True), 1) from None
                 if not reused:  # a reused connection may just have been closed by the server while idle
                     raise _Retry(f"{type(e).__name__}: {e}") from None
         try:
@@ -455,11 +455,11 @@ class RemoteStore(Store):
         if resp.status in (401, 403):
             hint = (f"; set {ENV_TOKEN} or {ENV_TOKEN_FILE}, or storage_options token/token_file"
                     if "Authorization" not in self.headers else " (the token was refused)")
-            err: Exception = RemoteError(f"{self.url}: HTTP {resp.status}{msg}{hint}")
+            err: Exception = RemoteError(f"{self.url}: HTTP {resp.status}{msg}{hint}", usage=True)
         elif resp.status == 409 and "incomplete" in msg:
             err = IncompleteCacheError(f"{self.url}: the server does not serve this cache yet{msg}")
         else:
-            err = RemoteError(f"{self.url}{key}: HTTP {resp.status}{msg}")
+            err = RemoteError(f"{self.url}{key}: HTTP {resp.status}{msg}", usage=resp.status < 500)
         return _final(err, 1)
 
 

@@ -275,3 +275,25 @@ def test_uncaught_exception_is_an_internal_error(cache: Path, monkeypatch: pytes
                           "'cachekit --debug info ...' for the traceback)\n")
     with pytest.raises(KeyError):
         run_cli("--debug", "info", str(cache), check=None)
+
+
+def test_remote_failures_are_io_errors_and_refusals_usage(cache: Path, tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on: connection refused on every try
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    res = run_cli("info", f"http://127.0.0.1:{port}/v1/caches/c.zarr/objects/", check=EXIT_IO)
+    assert res.stderr.count("\n") == 1 and "attempts failed" in res.stderr, res.stderr
+    root = tmp_path / "root"
+    shutil.copytree(cache, root / "c.zarr")
+    token = tmp_path / "token"
+    token.write_text("s3cret-token-0123456789abcdef\n")
+    token.chmod(0o600)
+    with live_server(ServerConfig(root=root, port=0, token_file=token)) as base:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CACHEKIT_TOKEN")}
+        with pytest.MonkeyPatch.context() as mp:
+            for k in set(os.environ) - set(env):
+                mp.delenv(k)
+            res = run_cli("info", f"{base}/v1/caches/c.zarr/objects/", check=2)  # no token: the caller's to fix
+    assert "HTTP 401" in res.stderr and res.stderr.count("\n") == 1, res.stderr
