@@ -168,8 +168,8 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     except CachekitError:
         raise
     except OSError as e:
-        if not e.errno:
-            raise
+        if not e.errno or isinstance(e, FileNotFoundError | NotADirectoryError | IsADirectoryError | FileExistsError):
+            raise  # a path that is not there or not what it should be: the input's problem (exit 2)
         raise storage_error(e, opts.out) from e
 
 

@@ -158,15 +158,12 @@ def _unreadable(root: Path, sub: str, e: BaseException) -> DatasetError:
                             f"files under {sub}/ (builds never download): {_first_line(e)}")
     for path in sorted((root / sub).glob("**/*.parquet")):
         try:
-            table = pq.read_table(path)
+            pq.read_table(path)  # reads and decompresses every page: damage anywhere in the file shows here
         except Exception as bad:
             rel = path.relative_to(root)
             held = _episodes_in(root, rel) if sub == "data" else None
             eps = f" (episodes {held[0]}-{held[-1]}, all frames)" if held else ""
             return DatasetError(f"dataset {root}: {rel}{eps} is unreadable ({type(bad).__name__}: {_first_line(bad)})")
-        if "episode_index" in table.column_names and sub == "data":
-            with contextlib.suppress(Exception):
-                table.column("episode_index").to_numpy()  # decodes the column: damage inside pages shows here
     return DatasetError(f"dataset {root}: lerobot cannot load {sub}/ ({type(e).__name__}: {_first_line(e)})")
 
 

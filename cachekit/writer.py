@@ -30,7 +30,7 @@ import xxhash
 import zarr
 
 from . import dtypes
-from .errors import CacheExistsError, IncompleteCacheError, ShapeError, StorageError, UnknownArrayError
+from .errors import CacheExistsError, CachekitError, IncompleteCacheError, ShapeError, UnknownArrayError
 from .fingerprint import (
     array_fingerprint,
     cache_fingerprint,
@@ -278,7 +278,7 @@ class CacheWriter:
         try:
             return self._store_shard(shard, data, source_digest)
         except OSError as e:  # disk full, permission denied, I/O error: one line naming path and sizes
-            if isinstance(e, StorageError) or not e.errno:
+            if isinstance(e, CachekitError) or not e.errno:
                 raise
             raise storage_error(e, self.location, needed=self.pending_bytes(), what=f"shard {shard}; the bytes needed are "
                                 "the rest of the cache's logical size") from e
