@@ -98,12 +98,13 @@ def free_bytes(path: str | os.PathLike[str]) -> int | None:
 def describe_os_error(e: OSError, path: str | os.PathLike[str] | None = None, *, needed: int | None = None,
                       what: str | None = None) -> str:
     """One line for an I/O failure: what failed, on which path (``what``: e.g. the shard being
-    written), and for a full disk how many bytes were ``needed`` and how many are free."""
+    written), and for a full disk how many bytes were ``needed`` (still to write, at most) and how
+    many are free."""
     where = str(e.filename) if getattr(e, "filename", None) else (str(path) if path is not None else None)
     at = (f" {where}" if where else "") + (f" ({what})" if what else "")
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         free = free_bytes(where) if where else None
-        sizes = [f"{format_bytes(needed)} needed"] if needed is not None else []
+        sizes = [f"up to {format_bytes(needed)} still to write"] if needed is not None else []
         sizes += [f"{format_bytes(free)} free there"] if free is not None else []
         return f"disk full writing{at}: {', '.join(sizes) or 'no space left on device'} (free some, or write elsewhere)"
     if e.errno in (errno.EACCES, errno.EPERM):

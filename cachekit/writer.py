@@ -181,8 +181,13 @@ class CacheWriter:
                 f"output {location} already exists and is not empty: pass --resume to continue that build, "
                 "or choose another output path"
             )
-        write_manifest(objects, manifest)  # first: the location is visibly an (incomplete) cache
-        _create_arrays(store, objects, manifest)
+        try:
+            write_manifest(objects, manifest)  # first: the location is visibly an (incomplete) cache
+            _create_arrays(store, objects, manifest)
+        except OSError as e:  # disk full or read-only already: name the path and the size of the whole cache
+            if isinstance(e, CachekitError) or not e.errno or isinstance(e, FileNotFoundError | NotADirectoryError):
+                raise
+            raise storage_error(e, location, needed=rows * row_bytes(arrays), what="creating the cache") from e
         return cls(location, manifest, storage_options=storage_options, threads=threads)
 
     @classmethod
@@ -280,8 +285,7 @@ class CacheWriter:
         except OSError as e:  # disk full, permission denied, I/O error: one line naming path and sizes
             if isinstance(e, CachekitError) or not e.errno:
                 raise
-            raise storage_error(e, self.location, needed=self.pending_bytes(), what=f"shard {shard}; the bytes needed are "
-                                "the rest of the cache's logical size") from e
+            raise storage_error(e, self.location, needed=self.pending_bytes(), what=f"shard {shard}") from e
 
     def pending_bytes(self) -> int:
         """Logical bytes of the shards not yet committed: an upper bound of the space the rest of

@@ -10,6 +10,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -184,9 +185,42 @@ def test_disk_full_while_writing_names_path_and_sizes(data: dict[str, np.ndarray
             w.write_shard(0, shard_data(data, a, b), source_digest=source_digest(0))
         msg = str(info.value)
         assert info.value.errno == errno.ENOSPC and info.value.exit_code == EXIT_IO
-        assert msg.startswith(f"disk full writing {path} (shard 0; "), msg
-        assert f"{w.pending_bytes():,} bytes) needed" in msg and "free there" in msg
+        n = w.pending_bytes()
+        assert n == ROWS * (sum(int(np.prod(v.shape[1:])) * v.dtype.itemsize for v in data.values()) + 8 * len(data))
+        assert msg == (f"disk full writing {path} (shard 0): up to {n / 1e3:.2f} kB ({n:,} bytes) still to write, "
+                       "0 bytes free there (free some, or write elsewhere)"), msg
         assert not [p for p in path.rglob("*.partial")], "a torn temporary file was left"
+
+
+def test_disk_filled_during_a_build_is_one_line_and_exit_74(toy_root: Path, tmp_path: Path) -> None:
+    import threading
+    import time
+
+    with small_fs(tmp_path / "small", "64m") as fs:  # room for the build: the space check passes
+        out = fs / "c.zarr"
+        stop = threading.Event()
+
+        def fill() -> None:  # another process filling the disk once the build has created its output
+            while not (out / "zarr.json").exists() and not stop.is_set():
+                time.sleep(0.001)
+            with open(fs / "filler", "wb") as f, contextlib.suppress(OSError):
+                while True:
+                    f.write(b"\0" * (1 << 20))
+                    f.flush()
+
+        t = threading.Thread(target=fill, daemon=True)
+        t.start()
+        try:
+            res = _cli_build(toy_root, out, check=EXIT_IO)
+        finally:
+            stop.set()
+            t.join(10)
+        line = res.stderr.strip()
+        assert "\n" not in line and line.startswith(f"cachekit build: error: disk full writing {out}"), line
+        # full while creating the arrays' metadata or while writing a shard, whichever the filler won
+        assert re.search(r" \((creating the cache|shard \d+)\): up to [\d.]+ MB \([\d,]+ bytes\) still to write, "
+                         r"([\d.]+ \w*B \()?[\d,]+ bytes\)? free there", line), line
+        assert not list(out.rglob("*.partial")), "a torn temporary file was left"
 
 
 def test_read_only_output_is_an_io_error(toy_root: Path, tmp_path: Path) -> None:
