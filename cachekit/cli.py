@@ -1,7 +1,10 @@
 """The ``cachekit`` command: one subcommand per stage, each a thin wrapper over a library function.
 
-Exit codes: 0 success; 1 a check ran and found a difference (verify; diff: contents differ or a side is damaged); 2 unusable input or
-usage (a clear one-line error; ``--debug`` shows the traceback); 130 interrupted.
+Exit codes (``cachekit.errors.EXIT_*``): 0 success; 1 a check ran and found a difference (verify;
+diff: contents differ or a side is damaged); 2 unusable input or usage (a clear one-line error;
+``--debug`` shows the traceback); 70 an internal error (an uncaught exception: one line and a hint
+to rerun with ``--debug``); 74 an I/O failure (disk full, permission denied, network), naming the
+path; 130 interrupted; 141 the output pipe was closed by its reader (quiet).
 """
 
 from __future__ import annotations
@@ -68,9 +71,12 @@ def _episodes(text: str | None) -> list[int] | None:
     for part in text.split(","):
         lo, sep, hi = part.partition("-")
         try:
-            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+            first, last = (int(lo), int(hi)) if sep else (int(lo), int(lo))
         except ValueError:
             raise ConfigError(f"--episodes expects e.g. '0-9,12', got {text!r}") from None
+        if last < first:
+            raise ConfigError(f"--episodes: range {part!r} is reversed (did you mean {last}-{first}?)")
+        out += list(range(first, last + 1))
     return out
 
 
@@ -103,6 +109,10 @@ def cmd_verify(a: argparse.Namespace) -> int:
         return _recompute(a)
     rep = verify(a.cache, workers=a.workers)
     lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
+    if rep.strays:  # a warning: no reader or server returns them, but they take space and confuse copies
+        lines.append(f"warning: {len(rep.strays)} stray object(s) that are no part of the cache: {', '.join(rep.strays[:5])}"
+                     + (" ..." if len(rep.strays) > 5 else "") + " (never read or served; `cachekit build ... --resume` removes "
+                     "a crashed build's journal and *.partial files)")
     status = "OK" if rep.ok else "FAILED"
     text = "\n".join([*lines, f"verify {status}: {rep.location}: {rep.shards} shards x {rep.arrays} arrays, "
                       f"fingerprint {rep.recomputed_fingerprint or '(not recomputed)'}"
@@ -277,22 +287,52 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
+    """Entry point; returns the exit code (see the module docstring, and ``cachekit.errors``)."""
     args = _parser().parse_args(argv)
-    from .errors import CachekitError
+    from . import errors as E
 
     try:
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # a closed pipe must fail here, inside the handler, not at interpreter exit
+        return code
     except KeyboardInterrupt:
         print("cachekit: interrupted", file=sys.stderr)
-        return 130
-    except CachekitError as e:
+        return E.EXIT_INTERRUPTED
+    except BrokenPipeError:
+        _drop_stdout()
+        return E.EXIT_PIPE
+    except E.CachekitError as e:
         if args.debug:
             raise
         print(f"cachekit {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
-    except (OSError, ValueError) as e:  # e.g. an unreadable path: still one line, still exit 2
-        if args.debug:
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, ValueError) as e:
+        if args.debug:  # a path that is not there, or a value that is wrong: unusable input
             raise
         print(f"cachekit {args.command}: error: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+        return E.EXIT_USAGE
+    except OSError as e:  # disk full, permission denied, I/O error, network: not the input's fault
+        if args.debug:
+            raise
+        from .store import describe_os_error
+
+        # the command's output path, when the failing call did not name one (lerobot's writers do not)
+        print(f"cachekit {args.command}: error: {describe_os_error(e, getattr(args, 'out', None))}", file=sys.stderr)
+        return E.EXIT_IO
+    except Exception as e:  # a bug: say so in one line, the traceback is one flag away
+        if args.debug:
+            raise
+        print(f"cachekit {args.command}: internal error: {type(e).__name__}: {e} "
+              f"(a bug in cachekit; rerun with 'cachekit --debug {args.command} ...' for the traceback)", file=sys.stderr)
+        return E.EXIT_INTERNAL
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush of a closed pipe stays quiet."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # not a real file (tests capture into StringIO)
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
