@@ -66,6 +66,8 @@ class BuildOptions:
     num_workers: int = 2
     progress: bool = True
     video_backend: str | None = None
+    #: Teacher loading options (``unnorm_key``, ``tokenizer``, ``ema``), passed to :func:`load_teacher`.
+    teacher_options: dict[str, Any] = field(default_factory=dict)
 
 
 def resolve_arrays(teacher: Teacher, shard_rows: int, chunk_rows: int) -> list[ArraySpec]:
@@ -161,7 +163,7 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
         raise ConfigError(f"--batch-size must be positive, got {opts.batch_size}")
     if opts.num_workers < 0:
         raise ConfigError(f"--num-workers must be >= 0, got {opts.num_workers}")
-    teacher = load_teacher(opts.teacher)
+    teacher = load_teacher(opts.teacher, **opts.teacher_options)
     source = open_source(opts.dataset, teacher, root=opts.root, key_overrides=opts.key_overrides, episodes=opts.episodes,
                          video_backend=opts.video_backend)
     teacher.bind(source.role_stats())

@@ -51,6 +51,7 @@ def cmd_build(a: argparse.Namespace) -> int:
         dataset=a.dataset, root=a.root, teacher=a.teacher, out=a.out, resume=a.resume, batch_size=a.batch_size,
         shard_rows=a.shard_rows, chunk_rows=a.chunk_rows, key_overrides=parse_key_overrides(a.map),
         episodes=_episodes(a.episodes), num_workers=a.num_workers, progress=not a.quiet, video_backend=a.video_backend,
+        teacher_options=_teacher_options(a),
     )
     manifest = build(opts, log=lambda s: print(s, file=sys.stderr))
     if manifest is not None:
@@ -81,7 +82,7 @@ def cmd_plan(a: argparse.Namespace) -> int:
 
     p = plan(a.teacher, dataset=a.dataset, root=a.root, rows=a.rows, key_overrides=parse_key_overrides(a.map),
              shard_rows=a.shard_rows, chunk_rows=a.chunk_rows, batch_size=a.batch_size, sample_rows=a.sample_rows,
-             num_workers=a.num_workers)
+             num_workers=a.num_workers, teacher_options=_teacher_options(a))
     _emit(p, a.json, format_plan(p))
     return 0
 
@@ -124,7 +125,8 @@ def _recompute(a: argparse.Namespace) -> int:
             count = int(a.recompute)
         except ValueError:
             raise ConfigError(f"--recompute takes a number of shards or 'all', got {a.recompute!r}") from None
-    rep = recompute(a.cache, a.teacher, shards=count, seed=a.seed, tolerance_ulps=a.tolerance, force=a.force)
+    rep = recompute(a.cache, a.teacher, shards=count, seed=a.seed, tolerance_ulps=a.tolerance, force=a.force,
+                    teacher_options=_teacher_options(a))
     lines = [f"{r.array}: {r.differing} of {r.elements} elements differ ({r.fraction_differing:.2%}), "
              f"max {r.max_ulps} ulps, max |diff| {r.max_abs_diff:g}" for r in rep.arrays]
     status = "OK" if rep.ok else "FAILED"
@@ -160,6 +162,59 @@ def cmd_serve(a: argparse.Namespace) -> int:
     serve(ServerConfig(root=Path(a.root), host=a.host, port=a.port, workers=a.workers,
                        token_file=Path(a.token_file) if a.token_file else None))
     return 0
+
+
+# -- published checkpoints (issue 9): teacher-loading flags, inspect-teacher, import-teacher -------------
+
+
+def _teacher_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that say how to load a checkpoint teacher (build, plan, verify --recompute, inspect/import)."""
+    p.add_argument("--unnorm-key", help="dataset in the checkpoint's dataset_statistics.json to normalize with "
+                   "(default: its only one; libero_10 also finds libero_10_no_noops)")
+    p.add_argument("--tokenizer", metavar="DIR", help="Llama-2 tokenizer directory for a CogACT checkpoint (none ships with it)")
+    p.add_argument("--no-ema", action="store_true", help="CogACT: use the raw action-model weights, not their EMA (default: EMA when present, as evaluated)")
+
+
+def _teacher_options(a: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if getattr(a, "unnorm_key", None):
+        out["unnorm_key"] = a.unnorm_key
+    if getattr(a, "tokenizer", None):
+        out["tokenizer"] = a.tokenizer
+    if getattr(a, "no_ema", False):
+        out["ema"] = False
+    return out
+
+
+def cmd_inspect_teacher(a: argparse.Namespace) -> int:
+    """Describe a teacher checkpoint: family, layout, config, parameters per part, statistics, key mapping."""
+    from .teachers.inspect import format_inspection, inspect_teacher
+
+    info = inspect_teacher(a.src, **_teacher_options(a))
+    _emit(info, a.json, format_inspection(info))
+    return 0
+
+
+def cmd_import_teacher(a: argparse.Namespace) -> int:
+    """Rewrite a checkpoint in cachekit's own layout."""
+    from .teachers.inspect import import_teacher
+
+    path, digest = import_teacher(a.src, a.out, **_teacher_options(a))
+    print(f"imported {a.src} into {path} (weights {digest})")
+    return 0
+
+
+def _add_checkpoint_commands(sub: Any) -> None:
+    it = sub.add_parser("inspect-teacher", help="family, config, parameter counts, statistics keys and key mapping of a teacher checkpoint")
+    it.add_argument("src", help="checkpoint directory (upstream OpenVLA-OFT / CogACT as published, or cachekit's layout)")
+    _teacher_flags(it)
+    it.add_argument("--json", action="store_true", help="print JSON")
+    it.set_defaults(func=cmd_inspect_teacher)
+    im = sub.add_parser("import-teacher", help="rewrite a teacher checkpoint in cachekit's layout (one safetensors file: fast digest, lazy load)")
+    im.add_argument("src", help="checkpoint directory (upstream or cachekit layout)")
+    im.add_argument("out", help="directory to create (config.json, model.safetensors, tokenizer, dataset_statistics.json)")
+    _teacher_flags(im)
+    im.set_defaults(func=cmd_import_teacher)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -199,6 +254,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--episodes", help="episodes to use, e.g. '0-9,12' (default all)")
     b.add_argument("--num-workers", type=int, default=2, help="DataLoader decode workers (default 2, this machine's cores)")
     b.add_argument("--video-backend", help="lerobot video backend (torchcodec or pyav; default: lerobot's choice)")
+    _teacher_flags(b)
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
     b.set_defaults(func=cmd_build)
@@ -214,6 +270,7 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--batch-size", type=int, default=8, help="teacher batch size for the measured run (default 8)")
     pl.add_argument("--sample-rows", type=int, default=32, help="rows decoded and run for the measurements (default 32)")
     pl.add_argument("--num-workers", type=int, default=2, help="decode workers the estimate assumes (default 2)")
+    _teacher_flags(pl)
     pl.add_argument("--json", action="store_true", help="print JSON")
     pl.set_defaults(func=cmd_plan)
 
@@ -233,6 +290,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --recompute: accept differences up to this many ulps (default 0: bitwise)")
     v.add_argument("--seed", type=int, default=0, help="with --recompute: seed of the shard sample (default 0)")
     v.add_argument("--force", action="store_true", help="with --recompute: compare even if the teacher's digests differ from the manifest")
+    _teacher_flags(v)
     v.set_defaults(func=cmd_verify)
 
     d = sub.add_parser("diff", help="compare two caches by content (exit 1 when they differ)")
@@ -248,6 +306,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
     s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
     s.set_defaults(func=cmd_serve)
+
+    _add_checkpoint_commands(sub)
 
     m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")
     m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")

@@ -37,11 +37,13 @@ def _numcodec(codec: CodecSpec) -> Any:
 
 def plan(teacher: str, *, dataset: str | None = None, root: str | None = None, rows: int | None = None,
          key_overrides: dict[str, str] | None = None, shard_rows: int = 256, chunk_rows: int = 16, batch_size: int = 8,
-         sample_rows: int = 32, num_workers: int = 2) -> dict[str, Any]:
-    """Sizes and time estimates for building ``teacher`` over ``dataset`` (or ``rows`` rows)."""
+         sample_rows: int = 32, num_workers: int = 2, teacher_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Sizes and time estimates for building ``teacher`` over ``dataset`` (or ``rows`` rows).
+
+    ``teacher_options`` go to :func:`~cachekit.teachers.load_teacher` (``unnorm_key``, ``tokenizer``, ``ema``)."""
     if dataset is None and rows is None:
         raise ConfigError("plan needs --dataset, or --rows to plan for a dataset that is not here")
-    model = load_teacher(teacher)
+    model = load_teacher(teacher, **(teacher_options or {}))
     source = None
     if dataset is not None:
         source = open_source(dataset, model, root=root, key_overrides=key_overrides)

@@ -91,12 +91,14 @@ def _pick_shards(num_shards: int, count: int | None, seed: int) -> list[int]:
 
 
 def recompute(location: str, teacher: str, *, shards: int | None = None, seed: int = 0, tolerance_ulps: int = 0,
-              force: bool = False) -> RecomputeReport:
-    """Rerun ``teacher`` on ``shards`` sampled shards (None: all) of the cache and compare its outputs."""
+              force: bool = False, teacher_options: dict[str, Any] | None = None) -> RecomputeReport:
+    """Rerun ``teacher`` on ``shards`` sampled shards (None: all) of the cache and compare its outputs.
+
+    ``teacher_options`` go to :func:`~cachekit.teachers.load_teacher` (``tokenizer``, ``ema``, ``unnorm_key``)."""
     from .build import _deterministic
 
     reader = CacheReader(location)
-    model = load_teacher(teacher)
+    model = load_teacher(teacher, **(teacher_options or {}))
     mine, theirs = model.provenance(), reader.manifest.provenance.teacher
     mismatch = [k for k in ("family", "weights_digest", "config_digest") if getattr(mine, k) != getattr(theirs, k)]
     if mismatch and not force:

@@ -29,9 +29,16 @@ TEACHERS = {
 }
 
 
-def load_teacher(name_or_dir: str) -> Teacher:
-    """A teacher by built-in name (``synthetic-oft``, ``synthetic-oft@SEED``, ``tiny-oft``, ...), or from an
-    HF-style checkpoint directory (see :func:`save_teacher`)."""
+def load_teacher(name_or_dir: str, *, unnorm_key: str | None = None, tokenizer: str | None = None, ema: bool = True,
+                 device: str | None = None) -> Teacher:
+    """A teacher by built-in name (``synthetic-oft``, ``synthetic-oft@SEED``, ``tiny-oft``, ...), or from a
+    checkpoint directory: cachekit's own layout (see :func:`save_teacher`), or an upstream OpenVLA-OFT or
+    CogACT directory as published (see :mod:`cachekit.teachers.upstream`).
+
+    ``unnorm_key`` picks the dataset in a checkpoint's ``dataset_statistics.json`` (default: its only
+    one); ``tokenizer`` is the Llama-2 tokenizer directory a CogACT checkpoint needs (none ships with
+    it); ``ema=False`` uses CogACT's raw action-model weights instead of their EMA.
+    """
     if name_or_dir in TEACHERS:
         return TEACHERS[name_or_dir]()
     family, sep, seed = name_or_dir.partition("@")  # synthetic-oft@7: the same teacher with another seed
@@ -39,5 +46,24 @@ def load_teacher(name_or_dir: str) -> Teacher:
         return SyntheticTeacher(family.split("-", 1)[1], seed=int(seed))
     path = Path(name_or_dir)
     if path.is_dir():
-        return load_checkpoint(path)
+        from .upstream import detect_layout
+
+        layout = detect_layout(path) if (path / "config.json").is_file() else "cachekit"
+        if layout == "openvla-oft":
+            from .upstream_oft import load_openvla_oft
+
+            return load_openvla_oft(path, unnorm_key=unnorm_key, device=device)
+        if layout == "cogact":
+            from .upstream_cogact import load_cogact
+
+            return load_cogact(path, unnorm_key=unnorm_key, tokenizer=tokenizer, ema=ema, device=device)
+        teacher = load_checkpoint(path, device=device)
+        from .statistics import read_statistics, select_statistics
+
+        found = read_statistics(path)
+        if found is not None:
+            teacher.statistics = select_statistics(found[0], unnorm_key, where=str(path), origin=found[1])
+        elif unnorm_key is not None:
+            raise TeacherError(f"teacher checkpoint {path}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json")
+        return teacher
     raise TeacherError(f"unknown teacher {name_or_dir!r}: not a built-in ({', '.join(TEACHERS)}) nor a checkpoint directory")

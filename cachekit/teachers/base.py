@@ -74,33 +74,55 @@ class TeacherSpec:
 
 @dataclass(frozen=True)
 class ActionNormalizer:
-    """OpenVLA's BOUNDS_Q99 normalization: ``2 (a - q01) / (q99 - q01) - 1``, clipped to [-1, 1].
+    """BOUNDS_Q99 normalization: ``2 (a - q01) / (q99 - q01 + eps) - 1``, clipped to [-1, 1].
 
-    Dimensions where q99 == q01 (constant, e.g. unused rotations) map to 0. ``mask`` selects the
-    dimensions normalized; the others pass through unchanged (the gripper, in OpenVLA's recipe).
+    ``mask`` selects the dimensions normalized; the others pass through unchanged (the gripper, in
+    OpenVLA's recipe). With ``eps == 0`` (statistics from the LeRobot dataset) dimensions where
+    q99 == q01 map to 0. With a checkpoint's statistics the rule is upstream's exactly: ``eps = 1e-8``,
+    then dimensions flagged in ``zero`` (where the statistics' min == max) set to 0 whatever the mask.
+    ``kind`` says which bounds q01/q99 really are (``bounds_q99``, or ``bounds_min_max`` when a dataset
+    had no quantiles); ``source`` describes where the statistics came from (recorded in the manifest).
     """
 
     q01: tuple[float, ...]
     q99: tuple[float, ...]
     mask: tuple[bool, ...]
+    eps: float = 0.0
+    zero: tuple[bool, ...] | None = None
+    kind: str = "bounds_q99"
+    source: Any = None
 
     def __call__(self, actions: np.ndarray) -> np.ndarray:
         """Normalize (..., A) float32 actions."""
         lo, hi = np.asarray(self.q01, np.float32), np.asarray(self.q99, np.float32)
+        x = np.asarray(actions, np.float32)
+        if self.eps:
+            out = np.clip(2.0 * (x - lo) / (hi - lo + np.float32(self.eps)) - 1.0, -1.0, 1.0)
+            out = np.where(np.asarray(self.mask), out, x)
+            if self.zero is not None:
+                out = np.where(np.asarray(self.zero), np.float32(0.0), out)
+            return out.astype(np.float32)
         span = hi - lo
         safe = np.where(span > 0, span, 1.0).astype(np.float32)
-        out = np.where(span > 0, np.clip(2.0 * (actions - lo) / safe - 1.0, -1.0, 1.0), 0.0).astype(np.float32)
-        return np.where(np.asarray(self.mask), out, actions).astype(np.float32)
+        out = np.where(span > 0, np.clip(2.0 * (x - lo) / safe - 1.0, -1.0, 1.0), 0.0).astype(np.float32)
+        return np.where(np.asarray(self.mask), out, x).astype(np.float32)
 
     def inverse(self, normalized: np.ndarray) -> np.ndarray:
-        """Map normalized actions back to the dataset's action space (for rollouts)."""
+        """Map normalized actions back to the dataset's action space (for rollouts), as upstream un-normalizes."""
         lo, hi = np.asarray(self.q01, np.float32), np.asarray(self.q99, np.float32)
-        out = (normalized + 1.0) / 2.0 * (hi - lo) + lo
+        out = (normalized + 1.0) / 2.0 * (hi - lo + np.float32(self.eps)) + lo
         return np.where(np.asarray(self.mask), out, normalized).astype(np.float32)
 
     def config(self) -> dict[str, Any]:
         """JSON-able description, recorded in the manifest's preprocessing config."""
-        return {"kind": "bounds_q99", "q01": list(self.q01), "q99": list(self.q99), "mask": list(self.mask)}
+        out: dict[str, Any] = {"kind": self.kind, "q01": list(self.q01), "q99": list(self.q99), "mask": list(self.mask)}
+        if self.eps:
+            out["eps"] = self.eps
+        if self.zero is not None:
+            out["zero"] = list(self.zero)
+        if self.source is not None:
+            out["statistics"] = self.source
+        return out
 
 
 class Teacher(ABC):

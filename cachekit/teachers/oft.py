@@ -166,10 +166,16 @@ class OftTeacher(PrismaticTeacher):
         return ids if ids[-1] == self.space else [*ids, self.space]
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        """Actions and proprio: BOUNDS_Q99 from lerobot's stats."""
+        """Actions and proprio: the checkpoint's statistics when it carries them, else BOUNDS_Q99 from lerobot's stats."""
         super().bind(stats)
-        lo, hi = _bounds(stats, ("observation.state", "state"), "observation.state", self.config.proprio_dim)
-        self.proprio_normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * self.config.proprio_dim))
+        if self.statistics is not None:
+            from .statistics import checkpoint_normalizers
+
+            _, self.proprio_normalizer = checkpoint_normalizers(self.statistics, action_dim=self.config.action_dim,
+                                                                proprio_dim=self.config.proprio_dim, where=self.name)
+            return
+        lo, hi, kind = _bounds(stats, ("observation.state", "state"), "observation.state", self.config.proprio_dim)
+        self.proprio_normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * self.config.proprio_dim), kind=kind)
 
     def preprocessing_config(self) -> dict[str, Any]:
         out = super().preprocessing_config()

@@ -44,6 +44,7 @@ from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
+from .statistics import CheckpointStatistics
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
 from .synthetic import prompt_for
 
@@ -315,16 +316,18 @@ def _rebuild_rotary(model: nn.Module, device: torch.device) -> None:
 # -- the teacher ---------------------------------------------------------------------------------
 
 
-def _bounds(stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """q01/q99 (min/max when quantiles are absent) of the first of ``keys`` present in lerobot's stats."""
+def _bounds(stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int) -> tuple[tuple[float, ...], tuple[float, ...], str]:
+    """q01/q99 (min/max when quantiles are absent) of the first of ``keys`` present in lerobot's stats, and
+    which they are (``bounds_q99`` or ``bounds_min_max``)."""
     s = next((stats[k] for k in keys if k in stats), {})
+    kind = "bounds_q99" if "q01" in s and "q99" in s else "bounds_min_max"
     lo, hi = s.get("q01", s.get("min")), s.get("q99", s.get("max"))
     if lo is None or hi is None:
         raise TeacherError(f"dataset stats have no q01/q99 (or min/max) for {what} (looked for {', '.join(keys)}): cannot normalize it")
     lo, hi = np.asarray(lo, np.float64).reshape(-1), np.asarray(hi, np.float64).reshape(-1)
     if lo.size != dim or hi.size != dim:
         raise TeacherError(f"dataset {what} has {lo.size} dimensions, the teacher expects {dim}")
-    return tuple(map(float, lo)), tuple(map(float, hi))
+    return tuple(map(float, lo)), tuple(map(float, hi)), kind
 
 
 class PrismaticTeacher(Teacher):
@@ -361,6 +364,8 @@ class PrismaticTeacher(Teacher):
         self.device = torch.device(device)
         self.materialize = materialize
         self.normalizer: ActionNormalizer | None = None
+        #: The checkpoint's own normalization statistics (``dataset_statistics.json``), chosen by ``unnorm_key``.
+        self.statistics: CheckpointStatistics | None = None
         self._model: nn.Module | None = None
         self._weights_digest: str | None = None
         self.bos, self.eos, self.pad = tokenizer.bos_token_id, tokenizer.eos_token_id, tokenizer.pad_token_id
@@ -441,10 +446,16 @@ class PrismaticTeacher(Teacher):
     # -- Teacher API -------------------------------------------------------------------------------
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        """BOUNDS_Q99 action normalization from lerobot's stats (the gripper is not normalized)."""
+        """Action normalization: from the checkpoint's own statistics when it carries them (upstream's rule,
+        see :mod:`cachekit.teachers.statistics`), else BOUNDS_Q99 from lerobot's stats (gripper not normalized)."""
         A = self.config.action_dim
-        lo, hi = _bounds(stats, ("action", "actions"), "action", A)
-        self.normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * (A - 1) + [False]))
+        if self.statistics is not None:
+            from .statistics import checkpoint_normalizers
+
+            self.normalizer, _ = checkpoint_normalizers(self.statistics, action_dim=A, proprio_dim=None, where=self.name)
+            return
+        lo, hi, kind = _bounds(stats, ("action", "actions"), "action", A)
+        self.normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * (A - 1) + [False]), kind=kind)
 
     def _bound(self) -> ActionNormalizer:
         if self.normalizer is None:
