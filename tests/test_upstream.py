@@ -202,3 +202,124 @@ def test_full_size_cogact_key_set_maps_completely():
     assert used == sum(p.numel() for p in model.parameters())
     assert sorted(mapping.ignored) == ["action_model/net.history_embedder.linear.bias", "action_model/net.history_embedder.linear.weight"]
     assert _llm({k: s.shape for k, s in mapping.mapped.items()}, "x") == load_teacher("cogact-7b").config.llm.model_copy(update={"vocab_size": 32064})
+
+
+# -- bad inputs: one line, exit 2 ------------------------------------------------------------------------------
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _edit_json(path: Path, **changes) -> None:
+    obj = json.loads(path.read_text())
+    obj.update(changes)
+    path.write_text(json.dumps(obj))
+
+
+def test_bad_upstream_checkpoints(dirs, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    oft, cog, tok = dirs["oft"][1], dirs["cogact"][1], ["--tokenizer", str(dirs["tok"])]
+    cases: list[tuple[Path, list[str], str]] = []
+    shard = "model-00001-of-00002.safetensors"  # holds the language model (keys sorted: language_model.* first)
+    d = _copy(oft, tmp_path / "misshaped")
+    part = load_file(str(d / shard))
+    key = next(k for k in sorted(part) if k.endswith("mlp.up_proj.weight"))
+    part[key] = torch.zeros(part[key].shape[0] + 1, part[key].shape[1], dtype=part[key].dtype)
+    save_file(part, str(d / shard))
+    cases.append((d, [], f"{shard}:{key} has shape (173, 128), the model expects (172, 128)"))
+    d = _copy(oft, tmp_path / "unexpected")
+    part = load_file(str(d / shard))
+    part["language_model.model.extra.weight"] = torch.zeros(2)
+    save_file(part, str(d / shard))
+    idx = json.loads((d / "model.safetensors.index.json").read_text())
+    idx["weight_map"]["language_model.model.extra.weight"] = shard
+    (d / "model.safetensors.index.json").write_text(json.dumps(idx))
+    cases.append((d, [], f"unexpected {shard}:language_model.model.extra.weight (shape (2,)"))
+    d = _copy(oft, tmp_path / "nohead")
+    (d / "action_head--150000_checkpoint.pt").unlink()
+    cases.append((d, [], "no action_head--*_checkpoint.pt"))
+    d = _copy(oft, tmp_path / "twoheads")
+    shutil.copy(d / "action_head--150000_checkpoint.pt", d / "action_head--50000_checkpoint.pt")
+    cases.append((d, [], "several action_head files (action_head--150000_checkpoint.pt, action_head--50000_checkpoint.pt)"))
+    d = _copy(oft, tmp_path / "pickled")
+    torch.save({"model.fc1.weight": torch.nn.Linear(2, 2)}, d / "proprio_projector--150000_checkpoint.pt")
+    cases.append((d, [], "refusing"))
+    d = _copy(oft, tmp_path / "missingshard")
+    (d / shard).unlink()
+    cases.append((d, [], f"names missing shard(s) {shard}"))
+    d = _copy(oft, tmp_path / "loraonly")
+    for f in d.glob("model*"):
+        f.unlink()
+    (d / "lora_adapter").mkdir()
+    (d / "lora_adapter" / "adapter_config.json").write_text("{}")
+    cases.append((d, [], "no merged weights (model*.safetensors), only lora_adapter/"))
+    d = _copy(oft, tmp_path / "vision")
+    _edit_json(d / "config.json", vision_backbone_id="siglip-vit-so400m")
+    cases.append((d, [], "vision_backbone_id 'siglip-vit-so400m' is not supported"))
+    d = _copy(oft, tmp_path / "notok")
+    (d / "tokenizer.json").unlink()
+    cases.append((d, [], "no tokenizer.json"))
+    d = _copy(oft, tmp_path / "twostats")
+    (d / "dataset_statistics.json").write_text(json.dumps({**STATISTICS, "libero_goal_no_noops": STATISTICS["libero_10_no_noops"]}))
+    cases.append((d, [], "choose one with --unnorm-key (libero_10_no_noops, libero_goal_no_noops)"))
+    cases.append((oft, ["--unnorm-key", "bridge"], "--unnorm-key 'bridge' is not in dataset_statistics.json (keys: libero_10_no_noops)"))
+    cases.append((cog, [], "ships no tokenizer: pass --tokenizer DIR"))
+    cases.append((cog, ["--tokenizer", str(tmp_path)], "no tokenizer.json there"))
+    d = _copy(cog, tmp_path / "nockpt")
+    shutil.rmtree(d / "checkpoints")
+    cases.append((d, tok, "expected one checkpoints/*.pt, found none"))
+    d = _copy(cog, tmp_path / "dit")
+    _edit_json(d / "config.json", action_model_type="DiT-XL")
+    cases.append((d, tok, "action_model_type 'DiT-XL' is not one of DiT-S, DiT-B, DiT-L"))
+    d = _copy(cog, tmp_path / "ditsize")
+    _edit_json(d / "config.json", action_model_type="DiT-B")
+    cases.append((d, tok, "ema_diffusion/net.blocks.0.attn.proj.bias has shape (384,), the model expects (768,)"))
+    d = tmp_path / "novision"
+    t, state = _ours("cogact")
+    write_cogact(state, d, vision=False)
+    cases.append((d, tok, "has no vision_backbone weights (CogACT then takes the towers from the base VLM download"))
+    for d, flags, msg in cases:
+        res = run_cli("inspect-teacher", str(d), *flags, check=2)
+        err = res.stderr.strip()
+        assert msg in err and "\n" not in err and "Traceback" not in err, (d.name, err)
+    assert "it exists" in run_cli("import-teacher", str(oft), str(tmp_path), check=2).stderr
+
+
+# -- normalization ---------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_statistics_normalize_with_upstreams_formula(dirs):
+    """Known values computed here from upstream's rule, written out independently of the implementation."""
+    t = load_teacher(str(dirs["oft"][1]), unnorm_key="libero_10")
+    t.bind({})  # the dataset's statistics are not used: the checkpoint carries its own
+    a = np.array([[0.25, 0.4, 2.0, -0.2, 0.7, 0.3, 0.6]], np.float32)
+    got = t.normalizer(a)
+    s = STATISTICS["libero_10_no_noops"]["action"]
+    want = []
+    for i, x in enumerate(a[0]):
+        lo, hi = np.float32(s["q01"][i]), np.float32(s["q99"][i])
+        y = np.float32(2) * (x - lo) / (hi - lo + np.float32(1e-8)) - np.float32(1)
+        y = min(max(y, -1.0), 1.0) if s["mask"][i] else x
+        want.append(0.0 if s["min"][i] == s["max"][i] else y)
+    np.testing.assert_array_equal(got[0], np.array(want, np.float32))
+    assert got[0, 4] == 0.0 and got[0, 6] == np.float32(0.6) and got[0, 2] == 1.0  # zeroed constant dim, raw gripper, clipped
+    from cachekit.teachers.statistics import checkpoint_normalizers, select_statistics
+
+    # q01 == q99 but min != max: upstream's 1e-8 sends x == q01 to -1 and x > q01 to +1 (the old rule gave 0)
+    entry = {"action": {"q01": [0.2, 0.0], "q99": [0.2, 1.0], "min": [-1.0, 0.0], "max": [1.0, 1.0], "mask": [True, True]}}
+    norm, _ = checkpoint_normalizers(select_statistics({"k": entry}, None, where="x", origin="test"), action_dim=2, proprio_dim=None, where="x")
+    assert norm(np.array([0.2, 0.25], np.float32)).tolist() == [-1.0, -0.5]
+    assert norm(np.array([0.2000001, 0.75], np.float32)).tolist() == [1.0, 0.5]
+    p = t.proprio_normalizer(np.array([0.5, -3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5], np.float32))
+    assert p[0] == np.float32(2 * 1.5 / (2 + 1e-8) - 1) and p[1] == -1.0 and p[7] == 0.0  # min == max (0.5): zeroed
+
+
+def test_dataset_statistics_kind_is_recorded_honestly():
+    t = load_teacher("tiny-oft")
+    t.bind({"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}})
+    cfg = t.preprocessing_config()
+    assert cfg["actions"]["kind"] == "bounds_min_max" and cfg["proprio"]["kind"] == "bounds_q99"
+    assert "statistics" not in cfg["actions"] and "eps" not in cfg["actions"]  # LeRobot stats: the old rule, goldens unchanged
