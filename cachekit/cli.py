@@ -173,6 +173,10 @@ def _teacher_flags(p: argparse.ArgumentParser) -> None:
                    "(default: its only one; libero_10 also finds libero_10_no_noops)")
     p.add_argument("--tokenizer", metavar="DIR", help="Llama-2 tokenizer directory for a CogACT checkpoint (none ships with it)")
     p.add_argument("--no-ema", action="store_true", help="CogACT: use the raw action-model weights, not their EMA (default: EMA when present, as evaluated)")
+    p.add_argument("--rotate-180", action="store_true", help="rotate frames by 180 degrees before preprocessing (LIBERO renders upside down and "
+                   "OFT's eval flips them; LeRobot LIBERO ports store them already flipped, so the default is off)")
+    p.add_argument("--jpeg-quality", type=int, metavar="Q", help="JPEG round trip at quality Q before resizing, as OFT's LIBERO eval "
+                   "does (95); default none: the ports' frames already went through JPEG once")
 
 
 def _teacher_options(a: argparse.Namespace) -> dict[str, Any]:
@@ -183,6 +187,10 @@ def _teacher_options(a: argparse.Namespace) -> dict[str, Any]:
         out["tokenizer"] = a.tokenizer
     if getattr(a, "no_ema", False):
         out["ema"] = False
+    if getattr(a, "rotate_180", False):
+        out["rotate_180"] = True
+    if getattr(a, "jpeg_quality", None) is not None:
+        out["jpeg_quality"] = a.jpeg_quality
     return out
 
 

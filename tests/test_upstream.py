@@ -323,3 +323,29 @@ def test_dataset_statistics_kind_is_recorded_honestly():
     cfg = t.preprocessing_config()
     assert cfg["actions"]["kind"] == "bounds_min_max" and cfg["proprio"]["kind"] == "bounds_q99"
     assert "statistics" not in cfg["actions"] and "eps" not in cfg["actions"]  # LeRobot stats: the old rule, goldens unchanged
+
+
+# -- frames: LIBERO's orientation and OFT's evaluation JPEG round trip ------------------------------------------
+
+
+def test_rotation_and_jpeg_round_trip_options(tmp_path):
+    import io
+
+    from PIL import Image
+
+    img = np.random.default_rng(3).integers(0, 256, (64, 48, 3), dtype=np.uint8)
+    plain, rot = load_teacher("tiny-oft"), load_teacher("tiny-oft", rotate_180=True)
+    flipped = np.ascontiguousarray(img[::-1, ::-1])
+    assert np.array_equal(rot.prepare_image(img), plain.prepare_image(flipped))
+    assert not np.array_equal(rot.prepare_image(img), plain.prepare_image(img))
+    jpeg = load_teacher("tiny-oft", jpeg_quality=95)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, "JPEG", quality=95)  # what the option does first, done here by hand
+    decoded = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
+    assert np.array_equal(jpeg.prepare_image(img), plain.prepare_image(decoded))
+    assert jpeg.config.jpeg_quality == 95 and jpeg.provenance().config_digest != plain.provenance().config_digest
+    jpeg.bind({"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}})
+    assert jpeg.preprocessing_config()["jpeg_round_trip"] == "PIL JPEG quality 95"
+    err = run_cli("plan", "--teacher", "tiny-oft", "--rows", "10", "--jpeg-quality", "0", check=2).stderr.strip()
+    assert "--jpeg-quality must be 1..100" in err and "\n" not in err
+    assert "transformer teachers only" in run_cli("plan", "--teacher", "synthetic-oft", "--rows", "10", "--rotate-180", check=2).stderr

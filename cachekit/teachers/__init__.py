@@ -30,15 +30,30 @@ TEACHERS = {
 
 
 def load_teacher(name_or_dir: str, *, unnorm_key: str | None = None, tokenizer: str | None = None, ema: bool = True,
-                 device: str | None = None) -> Teacher:
+                 device: str | None = None, rotate_180: bool = False, jpeg_quality: int | None = None) -> Teacher:
     """A teacher by built-in name (``synthetic-oft``, ``synthetic-oft@SEED``, ``tiny-oft``, ...), or from a
     checkpoint directory: cachekit's own layout (see :func:`save_teacher`), or an upstream OpenVLA-OFT or
     CogACT directory as published (see :mod:`cachekit.teachers.upstream`).
 
     ``unnorm_key`` picks the dataset in a checkpoint's ``dataset_statistics.json`` (default: its only
     one); ``tokenizer`` is the Llama-2 tokenizer directory a CogACT checkpoint needs (none ships with
-    it); ``ema=False`` uses CogACT's raw action-model weights instead of their EMA.
+    it); ``ema=False`` uses CogACT's raw action-model weights instead of their EMA. ``rotate_180`` and
+    ``jpeg_quality`` set the transformer teachers' frame preprocessing (part of their config, so of the
+    cache's provenance): a 180-degree rotation, and a JPEG round trip as OFT's LIBERO evaluation does.
     """
+    teacher = _load(name_or_dir, unnorm_key=unnorm_key, tokenizer=tokenizer, ema=ema, device=device)
+    if rotate_180 or jpeg_quality is not None:
+        if not isinstance(teacher, PrismaticTeacher):
+            raise TeacherError(f"teacher {name_or_dir}: --rotate-180 / --jpeg-quality apply to transformer teachers only")
+        try:
+            teacher.config = type(teacher.config).model_validate({**teacher.config.model_dump(), "rotate_180": rotate_180,
+                                                                  "jpeg_quality": jpeg_quality})
+        except ValueError as e:
+            raise TeacherError(f"teacher {name_or_dir}: {str(e).splitlines()[0]}: --jpeg-quality must be 1..100") from None
+    return teacher
+
+
+def _load(name_or_dir: str, *, unnorm_key: str | None, tokenizer: str | None, ema: bool, device: str | None) -> Teacher:
     if name_or_dir in TEACHERS:
         return TEACHERS[name_or_dir]()
     family, sep, seed = name_or_dir.partition("@")  # synthetic-oft@7: the same teacher with another seed

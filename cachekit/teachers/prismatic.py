@@ -155,6 +155,8 @@ class PrismaticConfig(_Config):
     resize: Literal["lanczos", "bilinear", "bicubic"] = Field(description="PIL filter resizing frames to image_size.")
     center_crop_scale: float = Field(1.0, gt=0, le=1, description="Area fraction of the centre crop (resized back); 1: none.")
     gripper: Literal["clip_invert", "raw"] = Field("clip_invert", description="clip_invert: 1 - clip(g, 0, 1) as the RLDS LIBERO pipeline.")
+    rotate_180: bool = Field(False, description="Rotate frames by 180 degrees first (LIBERO renders upside down; OFT's eval flips them).")
+    jpeg_quality: int | None = Field(None, ge=1, le=100, description="JPEG round trip at this quality before resizing (OFT's eval: 95); None: none.")
 
     @property
     def patches_per_image(self) -> int:
@@ -471,7 +473,9 @@ class PrismaticTeacher(Teacher):
                 "prompt": prompt_for("{instruction}"), "prompt_suffix": self.suffix_description,
                 "tokenizer_digest": xxhash.xxh3_128_hexdigest(self.tokenizer.backend_tokenizer.to_str().encode()),
                 "max_prompt_tokens": c.max_prompt_tokens, "pad_token_id": self.pad, "gripper": c.gripper,
-                "actions": self._bound().config()}
+                "actions": self._bound().config(),
+                **({"rotate_180": True} if c.rotate_180 else {}),
+                **({"jpeg_round_trip": f"PIL JPEG quality {c.jpeg_quality}"} if c.jpeg_quality else {})}
 
     def prepare_image(self, img: np.ndarray) -> np.ndarray:
         """uint8 (H, W, 3) -> resized (and centre-cropped, resized back) uint8 (S, S, 3)."""
@@ -480,7 +484,16 @@ class PrismaticTeacher(Teacher):
             raise TeacherError(f"frames must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
         S, c = self.config.image_size, self.config
         filt = {"lanczos": Image.LANCZOS, "bilinear": Image.BILINEAR, "bicubic": Image.BICUBIC}[c.resize]
-        pil = Image.fromarray(img).resize((S, S), filt)
+        if c.rotate_180:
+            img = np.ascontiguousarray(img[::-1, ::-1])
+        pil = Image.fromarray(img)
+        if c.jpeg_quality:
+            import io
+
+            buf = io.BytesIO()
+            pil.save(buf, format="JPEG", quality=c.jpeg_quality)
+            pil = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+        pil = pil.resize((S, S), filt)
         if c.center_crop_scale < 1:
             side = math.sqrt(c.center_crop_scale) * S
             lo = (S - side) / 2
