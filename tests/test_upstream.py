@@ -349,3 +349,47 @@ def test_rotation_and_jpeg_round_trip_options(tmp_path):
     err = run_cli("plan", "--teacher", "tiny-oft", "--rows", "10", "--jpeg-quality", "0", check=2).stderr.strip()
     assert "--jpeg-quality must be 1..100" in err and "\n" not in err
     assert "transformer teachers only" in run_cli("plan", "--teacher", "synthetic-oft", "--rows", "10", "--rotate-180", check=2).stderr
+
+
+def test_oft_single_file_plain_keys_inline_stats_and_lora_listed(dirs, tmp_path):
+    """One model.safetensors, component keys without DDP's prefix, norm_stats inline in config.json (no
+    dataset_statistics.json), a lora_adapter/ next to merged weights: loads, and the adapter is listed as ignored."""
+    from safetensors.torch import load_file, save_file
+
+    src = dirs["oft"][1]
+    d = _copy(src, tmp_path / "single")
+    merged = {}
+    for f in sorted(d.glob("model-*.safetensors")):
+        merged.update(load_file(str(f)))
+        f.unlink()
+    (d / "model.safetensors.index.json").unlink()
+    save_file(merged, str(d / "model.safetensors"))
+    for comp in ("action_head", "proprio_projector"):
+        p = d / f"{comp}--150000_checkpoint.pt"
+        torch.save({k.removeprefix("module."): v for k, v in torch.load(p, weights_only=True).items()}, p)
+    (d / "dataset_statistics.json").unlink()
+    _edit_json(d / "config.json", norm_stats=STATISTICS)
+    (d / "lora_adapter").mkdir()
+    (d / "lora_adapter" / "adapter_model.safetensors").write_bytes(b"")
+    t = load_teacher(str(d))
+    assert t.causal is False  # OFT's bidirectional attention (test_teachers checks what the mask does)
+    assert t.statistics.origin == "config.json norm_stats" and t.statistics.key == "libero_10_no_noops"
+    assert t.mapping.summary()["ignored"] == {"lora_adapter/adapter_model.safetensors": "LoRA adapter: the merged weights are used"}
+    state = dirs["oft"][2]
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(v, state[k]), k
+    assert t.weight_files == ["action_head--150000_checkpoint.pt", "model.safetensors", "proprio_projector--150000_checkpoint.pt"]
+
+
+@pytest.mark.slow
+def test_upstream_teacher_prepares_in_spawned_workers(dirs, toy_root, tmp_path):
+    """The build's DataLoader workers get the upstream teacher by pickle (config, tokenizer, statistics, mapping; never weights)."""
+    import pickle
+
+    t = load_teacher(str(dirs["oft"][1]))
+    _ = t.model
+    blob = pickle.dumps(t)
+    assert len(blob) < 2_000_000 and pickle.loads(blob)._model is None
+    res = run_cli("build", "--dataset", str(toy_root), "--teacher", str(dirs["oft"][1]), "--out", str(tmp_path / "w.zarr"), "--num-workers", "1",
+                  "--quiet", "--episodes", "0", "--shard-rows", "16", "--json")
+    assert json.loads(res.stdout)["rows"] > 0
