@@ -44,8 +44,8 @@ from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
-from .statistics import CheckpointStatistics
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
+from .statistics import CheckpointStatistics
 from .synthetic import prompt_for
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
