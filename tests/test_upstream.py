@@ -323,6 +323,9 @@ def test_dataset_statistics_kind_is_recorded_honestly():
     cfg = t.preprocessing_config()
     assert cfg["actions"]["kind"] == "bounds_min_max" and cfg["proprio"]["kind"] == "bounds_q99"
     assert "statistics" not in cfg["actions"] and "eps" not in cfg["actions"]  # LeRobot stats: the old rule, goldens unchanged
+    syn = load_teacher("synthetic-oft")
+    syn.bind({"action": {"min": [-1.0] * 7, "max": [1.0] * 7}})
+    assert syn.preprocessing_config()["actions"]["kind"] == "bounds_min_max"
 
 
 # -- frames: LIBERO's orientation and OFT's evaluation JPEG round trip ------------------------------------------

@@ -97,7 +97,8 @@ class SyntheticTeacher(Teacher):
         lo, hi = np.asarray(lo, np.float32).reshape(-1), np.asarray(hi, np.float32).reshape(-1)
         if lo.size != self.spec.action_dim:
             raise TeacherError(f"dataset actions have {lo.size} dimensions, teacher {self.spec.family} expects {self.spec.action_dim}")
-        self.normalizer = ActionNormalizer(tuple(map(float, lo)), tuple(map(float, hi)), mask=tuple([True] * 6 + [False]))
+        kind = "bounds_q99" if "q01" in s and "q99" in s else "bounds_min_max"  # say which bounds these really are
+        self.normalizer = ActionNormalizer(tuple(map(float, lo)), tuple(map(float, hi)), mask=tuple([True] * 6 + [False]), kind=kind)
 
     def preprocessing_config(self) -> dict[str, Any]:
         """Resize, prompt and tokenization settings plus the action normalization."""
