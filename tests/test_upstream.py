@@ -238,6 +238,11 @@ def test_bad_upstream_checkpoints(dirs, tmp_path):
     idx["weight_map"]["language_model.model.extra.weight"] = shard
     (d / "model.safetensors.index.json").write_text(json.dumps(idx))
     cases.append((d, [], f"unexpected {shard}:language_model.model.extra.weight (shape (2,)"))
+    d = _copy(oft, tmp_path / "missingkey")
+    head = torch.load(d / "action_head--150000_checkpoint.pt", weights_only=True)
+    del head["module.model.fc2.bias"]
+    torch.save(head, d / "action_head--150000_checkpoint.pt")
+    cases.append((d, [], "missing action_head.model.fc2.bias (shape (7,))"))
     d = _copy(oft, tmp_path / "nohead")
     (d / "action_head--150000_checkpoint.pt").unlink()
     cases.append((d, [], "no action_head--*_checkpoint.pt"))
