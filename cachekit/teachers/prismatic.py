@@ -45,6 +45,7 @@ from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
+from .statistics import CheckpointStatistics
 from .synthetic import prompt_for
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
@@ -154,6 +155,8 @@ class PrismaticConfig(_Config):
     resize: Literal["lanczos", "bilinear", "bicubic"] = Field(description="PIL filter resizing frames to image_size.")
     center_crop_scale: float = Field(1.0, gt=0, le=1, description="Area fraction of the centre crop (resized back); 1: none.")
     gripper: Literal["clip_invert", "raw"] = Field("clip_invert", description="clip_invert: 1 - clip(g, 0, 1) as the RLDS LIBERO pipeline.")
+    rotate_180: bool = Field(False, description="Rotate frames by 180 degrees first (LIBERO renders upside down; OFT's eval flips them).")
+    jpeg_quality: int | None = Field(None, ge=1, le=100, description="JPEG round trip at this quality before resizing (OFT's eval: 95); None: none.")
 
     @property
     def patches_per_image(self) -> int:
@@ -315,16 +318,18 @@ def _rebuild_rotary(model: nn.Module, device: torch.device) -> None:
 # -- the teacher ---------------------------------------------------------------------------------
 
 
-def _bounds(stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """q01/q99 (min/max when quantiles are absent) of the first of ``keys`` present in lerobot's stats."""
+def _bounds(stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int) -> tuple[tuple[float, ...], tuple[float, ...], str]:
+    """q01/q99 (min/max when quantiles are absent) of the first of ``keys`` present in lerobot's stats, and
+    which they are (``bounds_q99`` or ``bounds_min_max``)."""
     s = next((stats[k] for k in keys if k in stats), {})
+    kind = "bounds_q99" if "q01" in s and "q99" in s else "bounds_min_max"
     lo, hi = s.get("q01", s.get("min")), s.get("q99", s.get("max"))
     if lo is None or hi is None:
         raise TeacherError(f"dataset stats have no q01/q99 (or min/max) for {what} (looked for {', '.join(keys)}): cannot normalize it")
     lo, hi = np.asarray(lo, np.float64).reshape(-1), np.asarray(hi, np.float64).reshape(-1)
     if lo.size != dim or hi.size != dim:
         raise TeacherError(f"dataset {what} has {lo.size} dimensions, the teacher expects {dim}")
-    return tuple(map(float, lo)), tuple(map(float, hi))
+    return tuple(map(float, lo)), tuple(map(float, hi)), kind
 
 
 class PrismaticTeacher(Teacher):
@@ -361,6 +366,8 @@ class PrismaticTeacher(Teacher):
         self.device = torch.device(device)
         self.materialize = materialize
         self.normalizer: ActionNormalizer | None = None
+        #: The checkpoint's own normalization statistics (``dataset_statistics.json``), chosen by ``unnorm_key``.
+        self.statistics: CheckpointStatistics | None = None
         self._model: nn.Module | None = None
         self._weights_digest: str | None = None
         self.bos, self.eos, self.pad = tokenizer.bos_token_id, tokenizer.eos_token_id, tokenizer.pad_token_id
@@ -441,10 +448,16 @@ class PrismaticTeacher(Teacher):
     # -- Teacher API -------------------------------------------------------------------------------
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        """BOUNDS_Q99 action normalization from lerobot's stats (the gripper is not normalized)."""
+        """Action normalization: from the checkpoint's own statistics when it carries them (upstream's rule,
+        see :mod:`cachekit.teachers.statistics`), else BOUNDS_Q99 from lerobot's stats (gripper not normalized)."""
         A = self.config.action_dim
-        lo, hi = _bounds(stats, ("action", "actions"), "action", A)
-        self.normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * (A - 1) + [False]))
+        if self.statistics is not None:
+            from .statistics import checkpoint_normalizers
+
+            self.normalizer, _ = checkpoint_normalizers(self.statistics, action_dim=A, proprio_dim=None, where=self.name)
+            return
+        lo, hi, kind = _bounds(stats, ("action", "actions"), "action", A)
+        self.normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * (A - 1) + [False]), kind=kind)
 
     def _bound(self) -> ActionNormalizer:
         if self.normalizer is None:
@@ -460,7 +473,9 @@ class PrismaticTeacher(Teacher):
                 "prompt": prompt_for("{instruction}"), "prompt_suffix": self.suffix_description,
                 "tokenizer_digest": xxhash.xxh3_128_hexdigest(self.tokenizer.backend_tokenizer.to_str().encode()),
                 "max_prompt_tokens": c.max_prompt_tokens, "pad_token_id": self.pad, "gripper": c.gripper,
-                "actions": self._bound().config()}
+                "actions": self._bound().config(),
+                **({"rotate_180": True} if c.rotate_180 else {}),
+                **({"jpeg_round_trip": f"PIL JPEG quality {c.jpeg_quality}"} if c.jpeg_quality else {})}
 
     def prepare_image(self, img: np.ndarray) -> np.ndarray:
         """uint8 (H, W, 3) -> resized (and centre-cropped, resized back) uint8 (S, S, 3)."""
@@ -469,7 +484,16 @@ class PrismaticTeacher(Teacher):
             raise TeacherError(f"frames must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
         S, c = self.config.image_size, self.config
         filt = {"lanczos": Image.LANCZOS, "bilinear": Image.BILINEAR, "bicubic": Image.BICUBIC}[c.resize]
-        pil = Image.fromarray(img).resize((S, S), filt)
+        if c.rotate_180:
+            img = np.ascontiguousarray(img[::-1, ::-1])
+        pil = Image.fromarray(img)
+        if c.jpeg_quality:
+            import io
+
+            buf = io.BytesIO()
+            pil.save(buf, format="JPEG", quality=c.jpeg_quality)
+            pil = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+        pil = pil.resize((S, S), filt)
         if c.center_crop_scale < 1:
             side = math.sqrt(c.center_crop_scale) * S
             lo = (S - side) / 2
