@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import xxhash
 from PIL import Image
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 from torch import nn
 
 from ..errors import TeacherError
@@ -46,9 +46,10 @@ from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
 from .synthetic import prompt_for
+from .widths import LayerWidth, check_widths, shrink_blocks
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
-           "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
+           "LayerWidth", "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
            "SPACE_TOKEN", "TINY_LLM", "TOY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
            "dinosiglip_towers", "file_digest", "load_checkpoint", "save_teacher", "state_dict_bytes"]
 
@@ -93,7 +94,12 @@ class VisionTowerConfig(_Config):
 
 
 class LlmConfig(_Config):
-    """The Llama backbone (the fields of ``transformers.LlamaConfig`` that define Llama-2)."""
+    """The Llama backbone (the fields of ``transformers.LlamaConfig`` that define Llama-2).
+
+    ``layers`` gives per-block widths (a pruned student); the head size stays ``hidden_size //
+    num_attention_heads`` of the dense config. It is left out of the JSON when ``None``, so a dense
+    config serializes (and digests) as before the field existed.
+    """
 
     vocab_size: int = Field(gt=0, description="Embedding rows (OpenVLA pads Llama-2's 32000 + <PAD> to 32064).")
     hidden_size: int = Field(gt=0, description="Model width D.")
@@ -104,6 +110,29 @@ class LlmConfig(_Config):
     max_position_embeddings: int = Field(2048, gt=0, description="Context length.")
     rms_norm_eps: float = Field(1e-5, gt=0, description="RMSNorm epsilon (Llama-2: 1e-5).")
     rope_theta: float = Field(10000.0, gt=0, description="RoPE base.")
+    layers: tuple[LayerWidth, ...] | None = Field(None, description="Per-block widths of a pruned student; None: every block dense.")
+
+    @model_serializer(mode="wrap")
+    def _omit_dense(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out = handler(self)
+        if self.layers is None:
+            out.pop("layers", None)
+        return out
+
+    @model_validator(mode="after")
+    def _widths_fit(self) -> LlmConfig:
+        check_widths(self.layers, self.num_hidden_layers)
+        return self
+
+    @property
+    def head_dim(self) -> int:
+        """Width of one attention head (128 in Llama-2-7B); pruning never changes it."""
+        return self.hidden_size // self.num_attention_heads
+
+    def widths(self) -> tuple[LayerWidth, ...]:
+        """Every block's width: ``layers``, or the dense counts repeated."""
+        return self.layers if self.layers is not None else (LayerWidth(num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads, intermediate_size=self.intermediate_size),) * self.num_hidden_layers
 
     def llama(self) -> Any:
         """The ``LlamaConfig`` (SDPA attention; the mask passed in decides causal or not)."""
@@ -240,6 +269,8 @@ class PrismaticVLM(nn.Module):
         self.vision_backbone = FusedVisionBackbone(cfg)
         self.projector = FusedMLPProjector(cfg.vision_dim, cfg.llm.hidden_size)
         self.language_model = LlamaForCausalLM(cfg.llm.llama())
+        if cfg.llm.layers is not None:
+            shrink_blocks(self.language_model, cfg.llm)
 
     def image_tokens(self, images: Sequence[torch.Tensor]) -> torch.Tensor:
         """Projected patch tokens of each image, image after image: (B, len(images) * patches, D)."""
