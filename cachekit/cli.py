@@ -169,6 +169,19 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a.out, fresh=a.fresh)
 
 
+def cmd_prune(a: argparse.Namespace) -> int:
+    """Width-prune (or depth-prune) a teacher into a student directory, scored on calibration rows of its cache."""
+    from .prune.run import PruneOptions, format_report, parse_ratios, prune
+
+    opts = PruneOptions(teacher=a.teacher, out=a.out, cache=a.cache, ratios=parse_ratios(a.ratio) if a.ratio else [],
+                        criterion=a.criterion, method=a.method, target_reduction=a.target_reduction, calib=a.calib, seed=a.seed,
+                        batch_size=a.batch_size, draws=a.draws, dry_run=a.dry_run, force=a.force, device=a.device,
+                        progress=not a.quiet)
+    rep = prune(opts, log=lambda s: print(s, file=sys.stderr))
+    _emit(rep, a.json, format_report(rep))
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cachekit", description="Teacher caches for offline VLA recovery: build, verify, read, serve.")
     p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
@@ -248,6 +261,28 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
     s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
     s.set_defaults(func=cmd_serve)
+
+    pr = sub.add_parser("prune", help="width-prune a teacher's backbone (or drop blocks) into a student, scored on its cache")
+    pr.add_argument("--teacher", required=True, help="teacher checkpoint directory (or preset) to prune; the student is of its family")
+    pr.add_argument("--cache", help="cache built by --teacher: calibration rows for the Taylor criteria and --method depth")
+    pr.add_argument("--ratio", help="nominal fraction of heads and channels removed per block (first and last kept), e.g. 0.5 or 50%%; "
+                                    "a comma-separated list makes a --dry-run table")
+    pr.add_argument("--criterion", default="action-taylor",
+                    help="action-taylor (default: |w*grad| of the family's action loss, the path the student is judged on), "
+                         "ce-taylor (LM cross-entropy on OpenVLA action tokens, OFT only), magnitude, random")
+    pr.add_argument("--method", default="width", help="width (default: heads and channels) or depth (whole blocks by linear CKA)")
+    pr.add_argument("--target-reduction", type=float, help="with --method depth: the effective backbone reduction wanted (nearest reachable)")
+    pr.add_argument("--calib", type=int, default=512, help="calibration rows drawn from the cache (default 512, a common one-shot size)")
+    pr.add_argument("--seed", type=int, default=0, help="seed of the calibration subset, CogACT's diffusion draws and --criterion random")
+    pr.add_argument("--batch-size", type=int, default=8, help="calibration rows per backward pass (default 8, the build's batch)")
+    pr.add_argument("--draws", type=int, default=4, help="CogACT: (timestep, noise) draws per row averaged in the loss (default 4)")
+    pr.add_argument("--device", help="device to prune on (default: the current GPU, else the CPU)")
+    pr.add_argument("--out", help="student directory to create (must not exist or be empty)")
+    pr.add_argument("--dry-run", action="store_true", help="print the plan from the config alone (no weights, no cache): seconds even for 7B")
+    pr.add_argument("--force", action="store_true", help="prune even if the cache was built by another teacher (weights digest differs)")
+    pr.add_argument("--quiet", action="store_true", help="no progress bar")
+    pr.add_argument("--json", action="store_true", help="print the report as JSON")
+    pr.set_defaults(func=cmd_prune)
 
     m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")
     m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")

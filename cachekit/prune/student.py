@@ -94,6 +94,7 @@ class PruningRecord(_Model):
     calibration: Calibration | None = Field(description="None for criteria that read no data (magnitude, random).")
     blocks: list[BlockKept] | None = Field(None, description="Width: every block of the pruned model, first and last unchanged.")
     kept_blocks: list[int] | None = Field(None, description="Depth: the pruned model's blocks that remain, in order.")
+    block_cka: list[float] | None = Field(None, description="Depth: linear CKA between each block's input and output.")
     params: ParamCounts
     effective_reduction: float = Field(description="1 - backbone_after / backbone_before.")
 
