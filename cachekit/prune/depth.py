@@ -43,7 +43,8 @@ __all__ = ["block_cka", "choose_blocks", "linear_cka"]
 
 def linear_cka(x: torch.Tensor, y: torch.Tensor) -> float:
     """Linear CKA of two (samples, features) matrices (the direct formula, for tests and small inputs)."""
-    x, y = x.double() - x.double().mean(0), y.double() - y.double().mean(0)
+    x, y = x.detach().double(), y.detach().double()
+    x, y = x - x.mean(0), y - y.mean(0)
     return float((y.T @ x).pow(2).sum() / ((x.T @ x).norm() * (y.T @ y).norm()))
 
 

@@ -43,7 +43,7 @@ if TYPE_CHECKING:
     from ..dataset import CacheDataset
     from ..teachers.prismatic import PrismaticTeacher
 
-__all__ = ["ACTION_BINS", "CRITERIA", "DATA_CRITERIA", "BlockScores", "action_token_ids", "criterion_arrays", "group_scores",
+__all__ = ["ACTION_BINS", "CRITERIA", "DATA_CRITERIA", "BlockScores", "action_token_ids", "check_criterion", "criterion_arrays", "group_scores",
            "select_kept"]
 
 CRITERIA = ("action-taylor", "ce-taylor", "magnitude", "random")
@@ -88,18 +88,25 @@ def _oft_ce_loss(teacher: PrismaticTeacher, batch: Mapping[str, torch.Tensor]) -
     return torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1).to(logits.device))
 
 
-def _loss_fn(teacher: PrismaticTeacher, criterion: str, seed: int, draws: int) -> Callable[[Mapping[str, torch.Tensor]], torch.Tensor]:
-    family = teacher.family
+def check_criterion(teacher: PrismaticTeacher, criterion: str) -> None:
+    """A one-line ConfigError when ``criterion`` is unknown or undefined for this teacher (before any work)."""
+    if criterion not in CRITERIA:
+        raise ConfigError(f"unknown --criterion {criterion!r} (choose from {', '.join(CRITERIA)})")
     if criterion == "ce-taylor":
-        if family != "oft":
+        if teacher.family != "oft":
             raise ConfigError(f"--criterion ce-taylor is defined for the OFT family (an LM head over OpenVLA's action tokens); "
-                              f"teacher {teacher.name} is {family}: use action-taylor")
+                              f"teacher {teacher.name} is {teacher.family}: use action-taylor")
         V = teacher.tokenizer.vocab_size
         if V < ACTION_BINS or V > teacher.config.llm.vocab_size:
             raise ConfigError(f"--criterion ce-taylor needs a tokenizer of at least {ACTION_BINS} base tokens (OpenVLA's action "
                               f"tokens are its last {ACTION_BINS} ids); teacher {teacher.name}'s has {V}")
+
+
+def _loss_fn(teacher: PrismaticTeacher, criterion: str, seed: int, draws: int) -> Callable[[Mapping[str, torch.Tensor]], torch.Tensor]:
+    check_criterion(teacher, criterion)
+    if criterion == "ce-taylor":
         return functools.partial(_oft_ce_loss, teacher)
-    if family == "cogact":
+    if teacher.family == "cogact":
         gen = torch.Generator().manual_seed(seed)
         return lambda b: teacher.loss(b, generator=gen, repeats=draws)
     return teacher.loss
@@ -174,8 +181,7 @@ def group_scores(teacher: PrismaticTeacher, criterion: str, blocks: Sequence[int
                  seed: int = 0, batch_size: int = 8, draws: int = 4, progress: bool = False) -> dict[int, BlockScores]:
     """Scores of every group of ``blocks`` under ``criterion`` (see the module docstring); ``data`` holds the
     calibration rows (the arrays of :func:`criterion_arrays`) for the Taylor criteria."""
-    if criterion not in CRITERIA:
-        raise ConfigError(f"unknown --criterion {criterion!r} (choose from {', '.join(CRITERIA)})")
+    check_criterion(teacher, criterion)
     if criterion == "random":
         gen, widths = torch.Generator().manual_seed(seed), teacher.config.llm.widths()
         return {i: BlockScores(i, torch.rand(widths[i].num_key_value_heads, generator=gen),

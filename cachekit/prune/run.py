@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError, TeacherError
 from .depth import block_cka, choose_blocks
-from .importance import CRITERIA, DATA_CRITERIA, criterion_arrays, group_scores, select_kept
+from .importance import CRITERIA, DATA_CRITERIA, check_criterion, criterion_arrays, group_scores, select_kept
 from .plan import backbone_params, check_ratio, depth_reductions, format_width_table, plan_width, prunable_blocks, width_plan_report
 from .student import Calibration, ParamCounts, PruningRecord, TeacherRef, drop_blocks, save_student, slice_width, student_config
 
@@ -121,6 +122,8 @@ def _check(opts: PruneOptions) -> None:
             check_ratio(opts.target_reduction, "--target-reduction")
     if not opts.dry_run and not opts.out:
         raise ConfigError("--out is required (the student directory to write), unless --dry-run")
+    if not opts.dry_run and Path(opts.out).exists() and (not Path(opts.out).is_dir() or any(Path(opts.out).iterdir())):
+        raise ConfigError(f"--out {opts.out} already exists and is not empty: choose a new student directory")
 
 
 def prune(opts: PruneOptions, log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
@@ -131,6 +134,8 @@ def prune(opts: PruneOptions, log: Callable[[str], None] = lambda s: None) -> di
     prunable_blocks(llm.num_hidden_layers)
     if opts.dry_run:
         return _dry_run(teacher, opts)
+    if opts.method == "width":
+        check_criterion(teacher, opts.criterion)
     arrays = criterion_arrays(teacher, opts.criterion) if opts.method == "width" else \
         [a.name for a in teacher.spec.arrays if a.name.startswith("inputs/")]
     data, cal = (None, None)
