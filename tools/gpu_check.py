@@ -9,13 +9,17 @@ whatever device torch sees (on a CPU it rehearses the same steps, with 2 gloo ra
    with every local GPU (2 gloo ranks on a CPU);
 3. ``cachekit diff`` of every build against the first: exit 0 means identical content, bit for bit;
 4. ``cachekit verify --recompute all`` of the first build: the teacher rerun from the cached inputs;
-5. the wall time of each build (rows/s), with ``torch.cuda`` device names.
+5. the wall time of each build (rows/s), with ``torch.cuda`` device names;
+6. with ``--prune CONFIG`` (e.g. ``oft-7b``): ``tools/bench/prune.py`` on that config with seeded random
+   weights -- time and peak GPU memory of the action-taylor importance pass against one
+   forward+backward of the same ``--prune-calib`` rows (rehearse on a CPU with ``--prune toy-oft``).
 
 It prints one JSON summary (also written to ``OUT/summary.json``) and exits 0 when every comparison
 is identical and every check passed, 1 otherwise.
 
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check               # ~4 min install, then minutes
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 4 --teachers tiny-oft
+    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 2 --teachers tiny-oft --prune oft-7b   # + the 7B prune timing
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=8, help="toy episodes (default 8)")
     p.add_argument("--teachers", default="tiny-oft,tiny-cogact", help="presets to check (default tiny-oft,tiny-cogact)")
     p.add_argument("--batch-size", type=int, default=8, help="teacher batch size (default 8)")
+    p.add_argument("--prune", help="also time the pruning importance pass on this config (oft-7b, cogact-7b; toy-oft on a CPU)")
+    p.add_argument("--prune-calib", type=int, default=512, help="calibration rows of the prune timing (default 512, the prune default)")
     a = p.parse_args()
 
     out = Path(a.out)
@@ -96,12 +102,31 @@ def main() -> int:
         result["recompute_bitwise"] = rc == 0
         ok &= rc == 0
         summary["teachers"][name] = result
+    if a.prune:
+        ok &= prune_timing(a, out, summary, log)
     summary["ok"] = bool(ok)
     text = json.dumps(summary, indent=2)
     (out / "summary.json").write_text(text + "\n")
     print(text)
     print(f"details: {log}")
     return 0 if ok else 1
+
+
+def prune_timing(a: argparse.Namespace, out: Path, summary: dict[str, Any], log: Path) -> bool:
+    """Step 6: tools/bench/prune.py on ``--prune`` (random weights on the device), one round; its JSON lines into the summary."""
+    bench = Path(__file__).resolve().parent / "bench" / "prune.py"
+    episodes = str(max(2, -(-a.prune_calib // 12)))  # ~16 rows per toy episode; a margin for short ones
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    cmd = [sys.executable, str(bench), "--config", a.prune, "--device", device, "--calib", str(a.prune_calib), "--rounds", "1",
+           "--episodes", episodes, "--batch-size", str(a.batch_size), "--workdir", str(out / "prune-bench")]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    summary["prune"] = {"config": a.prune, "exit": proc.returncode, "seconds": round(time.perf_counter() - t0, 1), "runs": lines,
+                        "ratio": next((x.split(": ")[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None)}
+    return proc.returncode == 0
 
 
 if __name__ == "__main__":
