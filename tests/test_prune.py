@@ -84,6 +84,7 @@ def assert_scores_match(got, groups, chans):
         assert got[i].groups.dtype == torch.float32 and (got[i].groups > 0).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", ["toy-oft", "gqa-oft", "toy-cogact"])
 def test_action_taylor_equals_a_per_parameter_autograd_reference(made, family):
     if family == "gqa-oft":
@@ -106,6 +107,7 @@ def test_action_taylor_equals_a_per_parameter_autograd_reference(made, family):
         assert got[1].groups.shape == (2,)
 
 
+@pytest.mark.slow
 def test_openvla_action_tokens_and_ce_taylor(made):
     V = 32000
     a = np.array([-1.5, -1.0, 0.0, 0.5, 1.0, 2.0], np.float32)
@@ -187,6 +189,7 @@ def test_depth_plan_lands_on_the_nearest_reachable_reduction():
         assert abs(red - target) == min(others)
 
 
+@pytest.mark.slow
 def test_block_cka_equals_cka_of_transformers_hidden_states(made):
     teacher = load_teacher(str(made["toy-oft"][0]))
     data = CacheDataset(made["toy-oft"][1], arrays="inputs/").subset(CALIB, seed=0)
@@ -205,6 +208,7 @@ def test_block_cka_equals_cka_of_transformers_hidden_states(made):
 # -- the command, end to end ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_width_prune_cli_student_reloads_and_builds_a_cache(made, toy_root):
     d, cache = made["toy-oft"]
     out = made["root"] / "s-oft"
@@ -231,6 +235,7 @@ def test_width_prune_cli_student_reloads_and_builds_a_cache(made, toy_root):
     assert "calibration: none" in text and "effective reduction" in text
 
 
+@pytest.mark.slow
 def test_depth_prune_cogact_reloads_and_equals_identity_blocks(made):
     d, cache = made["toy-cogact"]
     out = made["root"] / "d-cog"
@@ -276,6 +281,7 @@ def test_bad_input_is_one_line_exit_2(made, args, message):
     assert not (made["root"] / "never").exists()
 
 
+@pytest.mark.slow
 def test_cache_of_another_teacher_or_without_the_arrays(made):
     (od, oc), (cd, cc) = made["toy-oft"], made["toy-cogact"]
     never = str(made["root"] / "never")

@@ -118,14 +118,14 @@ def prune_timing(a: argparse.Namespace, out: Path, summary: dict[str, Any], log:
     episodes = str(max(2, -(-a.prune_calib // 12)))  # ~16 rows per toy episode; a margin for short ones
     device = "cuda" if torch.cuda.is_available() else "cpu"
     cmd = [sys.executable, str(bench), "--config", a.prune, "--device", device, "--calib", str(a.prune_calib), "--rounds", "1",
-           "--episodes", episodes, "--batch-size", str(a.batch_size), "--workdir", str(out / "prune-bench")]
+           "--repeats", "1", "--episodes", episodes, "--batch-size", str(a.batch_size), "--workdir", str(out / "prune-bench")]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
     lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
     summary["prune"] = {"config": a.prune, "exit": proc.returncode, "seconds": round(time.perf_counter() - t0, 1), "runs": lines,
-                        "ratio": next((x.split(": ")[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None)}
+                        "ratio": next((x.split(": ", 1)[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None)}
     return proc.returncode == 0
 
 

@@ -2,7 +2,8 @@
 
     ./dev run python tools/bench/prune.py                                   # toy-oft, calibration rows from a real cache
     ./dev run python tools/bench/prune.py --teacher toy-cogact --rounds 5
-    ./dev run python tools/bench/prune.py --config oft-7b --device cuda --calib 512 --rounds 1   # the GPU step
+    ./dev run python tools/bench/prune.py --config toy-oft --width 512 --calib 32   # wider random backbone: compute-bound
+    ./dev run python tools/bench/prune.py --config oft-7b --device cuda --calib 512 --rounds 1 --repeats 1   # the GPU step
 
 Two variants, each in a fresh process per round (so peak memory is its own), rounds interleaved:
 
@@ -17,7 +18,8 @@ noise stays out; the read time is printed on its own): from a cache built by the
 (``--teacher``: a preset or checkpoint; the cache is built once in ``--workdir``), or, with ``--config`` (a real-size family
 config with seeded random weights made on the device, for GPU timing without a checkpoint), from
 rows of the toy dataset prepared by the teacher and held in memory. Each process does one untimed
-warm-up batch first. Printed: median and range of the seconds, the ratio of medians (target <= 1.2),
+warm-up batch first, then ``--repeats`` timed passes. Printed: median, best and range of the passes, the
+ratios of medians and of best passes (target <= 1.2; on a shared machine the best pass is the steadier one),
 and peak memory -- ``torch.cuda.max_memory_allocated`` on a GPU, the process's peak RSS on a CPU --
 next to the model's own bytes. One JSON line per process is printed too.
 """
@@ -53,12 +55,18 @@ class MemoryRows:
         return {k: v[idx] for k, v in self.data.items()}
 
 
-def random_teacher(config: str, device: str):
-    """A family preset's config with seeded N(0, 0.02) weights made directly on ``device`` (no CPU copy)."""
+def random_teacher(config: str, device: str, width: int | None = None):
+    """A family preset's config (its backbone widened to ``width``, heads of 32, when given) with seeded
+    N(0, 0.02) weights made directly on ``device`` (no CPU copy)."""
     from cachekit.teachers import load_teacher
     from cachekit.teachers.prismatic import _rebuild_rotary
 
     t = load_teacher(config)
+    if width:
+        cfg = t.config
+        llm = cfg.llm.model_copy(update={"hidden_size": width, "intermediate_size": 4 * width, "num_attention_heads": width // 32,
+                                         "num_key_value_heads": width // 32})
+        t = type(t)(cfg.model_copy(update={"llm": llm}), name=f"{config}-w{width}", tokenizer=t.tokenizer)
     t.device = torch.device(device)
     model = t._cast(t.build_model("meta")).to_empty(device=device)  # cast on meta: no float32 copy of a 7B model
     g = torch.Generator(device=device).manual_seed(0)
@@ -99,7 +107,7 @@ def child(a: argparse.Namespace) -> None:
     torch.set_num_threads(a.threads)
     read_secs = 0.0
     if a.config:
-        teacher = random_teacher(a.config, a.device)
+        teacher = random_teacher(a.config, a.device, a.width)
         data = prepared_rows(teacher, Path(a.workdir) / "toy", a.calib, a.batch_size)
     else:
         teacher = load_teacher(str(Path(a.workdir) / "teacher"))
@@ -135,13 +143,15 @@ def child(a: argparse.Namespace) -> None:
     if cuda:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
-    t0 = time.perf_counter()
-    run(data)
-    if cuda:
-        torch.cuda.synchronize()
-    secs = time.perf_counter() - t0
+    times = []
+    for _ in range(a.repeats):
+        t0 = time.perf_counter()
+        run(data)
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
     peak = torch.cuda.max_memory_allocated() if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({"variant": a.child, "seconds": secs, "peak_bytes": peak, "peak_kind": "cuda allocated" if cuda else "RSS",
+    print(json.dumps({"variant": a.child, "seconds": times, "peak_bytes": peak, "peak_kind": "cuda allocated" if cuda else "RSS",
                       "model_bytes": model_bytes, "rows": len(data), "cache_read_seconds": read_secs, "device": torch.cuda.get_device_name() if cuda else "cpu"}))
 
 
@@ -153,7 +163,9 @@ def main() -> None:
     ap.add_argument("--calib", type=int, default=48, help="calibration rows (default 48)")
     ap.add_argument("--batch-size", type=int, default=8, help="rows per backward (default 8)")
     ap.add_argument("--draws", type=int, default=4, help="CogACT diffusion draws per row (default 4)")
-    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of both variants (default 3)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of both variants, a process each (default 3)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes per process after its warm-up (default 3)")
+    ap.add_argument("--width", type=int, help="with --config: widen the backbone to this D (heads of 32) so compute dominates")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process (default 1: the build's setting)")
     ap.add_argument("--workdir", help="keeps the toy dataset, teacher and cache between runs (default: a new temp dir)")
@@ -176,7 +188,8 @@ def main() -> None:
                            progress=False), log=lambda s: None)
     print(f"load {os.getloadavg()}; {a.config or a.teacher} on {a.device}, {a.calib} rows, batch {a.batch_size}", flush=True)
     args = [sys.executable, __file__, "--workdir", str(work), "--calib", str(a.calib), "--batch-size", str(a.batch_size),
-            "--draws", str(a.draws), "--device", a.device, "--threads", str(a.threads)] + (["--config", a.config] if a.config else [])
+            "--draws", str(a.draws), "--device", a.device, "--threads", str(a.threads), "--repeats", str(a.repeats)]
+    args += (["--config", a.config] if a.config else []) + (["--width", str(a.width)] if a.width else [])
     res: dict[str, list[dict]] = {"baseline": [], "importance": []}
     for _ in range(a.rounds):
         for v in res:
@@ -186,13 +199,15 @@ def main() -> None:
             line = json.loads(out.stdout.strip().splitlines()[-1])
             print(json.dumps(line), flush=True)
             res[v].append(line)
-    med = {v: statistics.median(r["seconds"] for r in rs) for v, rs in res.items()}
+    times = {v: [t for r in rs for t in r["seconds"]] for v, rs in res.items()}
+    med = {v: statistics.median(s) for v, s in times.items()}
     for v, rs in res.items():
-        s = [r["seconds"] for r in rs]
+        s = times[v]
         peak = max(r["peak_bytes"] for r in rs)
-        print(f"{v:>10}: median {med[v]:.2f}s (range {min(s):.2f}-{max(s):.2f}, {len(s)} runs), peak {rs[0]['peak_kind']} "
-              f"{peak / 2**30:.2f} GiB, model {rs[0]['model_bytes'] / 2**30:.2f} GiB")
-    print(f"importance / forward+backward: {med['importance'] / med['baseline']:.3f} (target <= 1.2)")
+        print(f"{v:>10}: median {med[v]:.3f}s, best {min(s):.3f}s (range {min(s):.3f}-{max(s):.3f}, {len(s)} passes), "
+              f"peak {rs[0]['peak_kind']} {peak / 2**30:.3f} GiB, model {rs[0]['model_bytes'] / 2**30:.3f} GiB")
+    print(f"importance / forward+backward: {med['importance'] / med['baseline']:.3f} (medians), "
+          f"{min(times['importance']) / min(times['baseline']):.3f} (best passes); target <= 1.2")
     print(f"load {os.getloadavg()}")
 
 
