@@ -138,13 +138,13 @@ def teacher_digest_of(directory: str | Path) -> str:
 
 def _rows(w: torch.Tensor, idx: torch.Tensor) -> nn.Linear:
     lin = nn.Linear(w.shape[1], idx.numel(), bias=False, device="meta")
-    lin.weight = nn.Parameter(w.index_select(0, idx.to(w.device)).clone(), requires_grad=w.requires_grad)
+    lin.weight = nn.Parameter(w.index_select(0, idx.to(w.device)), requires_grad=w.requires_grad)
     return lin
 
 
 def _cols(w: torch.Tensor, idx: torch.Tensor) -> nn.Linear:
     lin = nn.Linear(idx.numel(), w.shape[0], bias=False, device="meta")
-    lin.weight = nn.Parameter(w.index_select(1, idx.to(w.device)).contiguous(), requires_grad=w.requires_grad)
+    lin.weight = nn.Parameter(w.index_select(1, idx.to(w.device)), requires_grad=w.requires_grad)
     return lin
 
 
