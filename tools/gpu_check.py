@@ -16,6 +16,9 @@ whatever device torch sees (on a CPU it rehearses the same steps, with 2 gloo ra
    the same cached inputs in the same batches, in a third process: rows/s, peak GPU memory, load time
    and peak RSS, and the ratio build wall / forward-only (target <= 1.05 on the teacher loop). On a CPU
    it rehearses the same steps at a tiny size (``--oft-random tiny``).
+7. with ``--prune CONFIG`` (e.g. ``oft-7b``): ``tools/bench/prune.py`` on that config with seeded random
+   weights -- time and peak GPU memory of the action-taylor importance pass against one
+   forward+backward of the same ``--prune-calib`` rows (rehearse on a CPU with ``--prune toy-oft``).
 
 It prints one JSON summary (also written to ``OUT/summary.json``) and exits 0 when every comparison
 is identical and every check passed, 1 otherwise.
@@ -24,6 +27,7 @@ is identical and every check passed, 1 otherwise.
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 4 --teachers tiny-oft
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --oft-random tiny   # step 6 only, CPU rehearsal
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --episodes 48 --oft-episodes 0-47  # step 6 at 7B
+    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 2 --teachers tiny-oft --prune oft-7b   # + the 7B prune timing
 
 Step 6's build loop includes the DataLoader workers' start (spawned: each imports torch and lerobot and
 opens the dataset, seconds), a fixed cost the forward-only pass does not pay: give it enough rows (the
@@ -178,6 +182,8 @@ def main() -> int:
     p.add_argument("--oft-random", choices=["auto", "7b", "tiny", "none"], default="auto",
                    help="step 6: random-weights OFT at 7B shape (auto: 7b on a GPU, tiny on a CPU; none: skip)")
     p.add_argument("--oft-episodes", default="0-1", help="toy episodes step 6 builds (default 0-1: enough batches to time, minutes at 7B)")
+    p.add_argument("--prune", help="also time the pruning importance pass on this config (oft-7b, cogact-7b; toy-oft on a CPU)")
+    p.add_argument("--prune-calib", type=int, default=512, help="calibration rows of the prune timing (default 512, the prune default)")
     a = p.parse_args()
 
     out = Path(a.out)
@@ -225,12 +231,31 @@ def main() -> int:
     if size != "none":
         step_ok, summary["oft_random"] = oft_random_step(out, size, a.oft_episodes, a.batch_size, log)
         ok &= step_ok
+    if a.prune:
+        ok &= prune_timing(a, out, summary, log)
     summary["ok"] = bool(ok)
     text = json.dumps(summary, indent=2)
     (out / "summary.json").write_text(text + "\n")
     print(text)
     print(f"details: {log}")
     return 0 if ok else 1
+
+
+def prune_timing(a: argparse.Namespace, out: Path, summary: dict[str, Any], log: Path) -> bool:
+    """Step 7: tools/bench/prune.py on ``--prune`` (random weights on the device), one round; its JSON lines into the summary."""
+    bench = Path(__file__).resolve().parent / "bench" / "prune.py"
+    episodes = str(max(2, -(-a.prune_calib // 12)))  # ~16 rows per toy episode; a margin for short ones
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    cmd = [sys.executable, str(bench), "--config", a.prune, "--device", device, "--calib", str(a.prune_calib), "--rounds", "1",
+           "--repeats", "1", "--episodes", episodes, "--batch-size", str(a.batch_size), "--workdir", str(out / "prune-bench")]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    summary["prune"] = {"config": a.prune, "exit": proc.returncode, "seconds": round(time.perf_counter() - t0, 1), "runs": lines,
+                        "ratio": next((x.split(": ", 1)[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None)}
+    return proc.returncode == 0
 
 
 if __name__ == "__main__":
