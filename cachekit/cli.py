@@ -169,6 +169,34 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a.out, fresh=a.fresh)
 
 
+def cmd_recover(a: argparse.Namespace) -> int:
+    """Train a student from a cache alone (SFT or SFT+KD)."""
+    from .recover.config import RecoverConfig
+
+    cfg = RecoverConfig(cache=a.cache, student=a.student, objective=a.objective, out=a.out, steps=a.steps, lam=a.lam,
+                        ramp_steps=a.ramp_steps, batch_size=a.batch_size, lr=a.lr, lr_decay_step=a.lr_decay_step,
+                        lora_rank=a.lora_rank, lora_alpha=a.lora_alpha, full_finetune=a.full_finetune, head=a.head, seed=a.seed,
+                        num_workers=a.num_workers, save_every=a.save_every, merge=a.merge, progress=not a.quiet, resume=a.resume)
+    cfg.check()  # before torch loads: bad values fail in a blink
+    from .recover import recover
+
+    res = recover(cfg, log=lambda s: print(s, file=sys.stderr))
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = res["last"]
+        _emit(res, a.json, f"run {res['run']}: {res['steps']} steps, final student {res['final']}"
+              + (f" (last loss {last['loss']:.5f})" if last else ""))
+    return 0
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    """Offline metrics of a model on a held-out cache."""
+    from .recover.evaluate import evaluate, format_eval
+
+    rep = evaluate(a.cache, a.model, batch_size=a.batch_size, seed=a.seed)
+    _emit(rep, a.json, format_eval(rep))
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cachekit", description="Teacher caches for offline VLA recovery: build, verify, read, serve.")
     p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
@@ -248,6 +276,40 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
     s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
     s.set_defaults(func=cmd_serve)
+
+    # -- recovery (cachekit.recover) --
+    r = sub.add_parser("recover", help="train a pruned student from a cache alone: SFT or SFT+KD, LoRA or full fine-tuning")
+    r.add_argument("--cache", required=True, help="training cache: a path, fsspec URL or http(s):// URL from cachekit serve")
+    r.add_argument("--student", required=True, help="student checkpoint directory (a pruned student, or a dense model as its own student)")
+    r.add_argument("--objective", required=True, help="sft (task loss only) or sft+kd (plus lambda * MSE to the cached teacher states)")
+    r.add_argument("--lambda", dest="lam", type=float, help="KD weight after the ramp (default: 3 for OFT, 2 for CogACT, the paper's)")
+    r.add_argument("--ramp-steps", type=int, default=0, help="steps over which lambda ramps linearly from 0 (default 0: constant)")
+    r.add_argument("--steps", type=int, required=True, help="optimizer steps in total (a --resume may raise it)")
+    r.add_argument("--batch-size", type=int, default=8, help="rows per step per rank (default 8, OpenVLA-OFT's per-GPU batch)")
+    r.add_argument("--lr", type=float, default=5e-4, help="AdamW learning rate (default 5e-4, upstream OFT's LoRA rate)")
+    r.add_argument("--lr-decay-step", type=int, help="drop the rate 10x after this step (upstream OFT: 100000; default: constant)")
+    r.add_argument("--lora-rank", type=int, default=32, help="LoRA rank (default 32, the paper's)")
+    r.add_argument("--lora-alpha", type=int, default=16, help="LoRA alpha (default 16, the paper's)")
+    r.add_argument("--full-finetune", action="store_true", help="train every weight instead of LoRA adapters (e.g. a toy teacher from scratch)")
+    r.add_argument("--head", choices=["train", "freeze"], help="train or freeze the action head (default: train for OFT, freeze for CogACT)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the data order, LoRA init and CogACT's diffusion draws (default 0)")
+    r.add_argument("--num-workers", type=int, default=0, help="CacheLoader workers per rank (default 0: reads in the trainer; tiny models)")
+    r.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default 0: only at the end)")
+    r.add_argument("--out", required=True, help="run directory: config, log.jsonl, checkpoints, final student")
+    r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint, exactly")
+    r.add_argument("--merge", action="store_true", help="merge LoRA into the final student's weights (default: adapter kept beside them)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--json", action="store_true", help="print the result as JSON")
+    r.set_defaults(func=cmd_recover)
+
+    ev = sub.add_parser("eval", help="offline metrics of a model on a held-out cache, teacher and model on the same rows")
+    ev.add_argument("--cache", required=True, help="held-out cache (e.g. cachekit build --episodes on episodes not trained on)")
+    ev.add_argument("--model", required=True, help="model checkpoint directory (a recovered student's RUN/final, or any teacher checkpoint)")
+    ev.add_argument("--batch-size", type=int, default=8, help="rows per forward pass (default 8)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of CogACT's per-row diffusion draws for the action loss (default 0)")
+    ev.add_argument("--json", action="store_true", help="print JSON")
+    ev.set_defaults(func=cmd_eval)
+    # -- end of recovery --
 
     m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")
     m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")

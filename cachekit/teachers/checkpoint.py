@@ -28,10 +28,14 @@ from ..errors import TeacherError
 if TYPE_CHECKING:
     from .prismatic import PrismaticTeacher
 
-__all__ = ["CONFIG_FILE", "WEIGHTS_FILE", "file_digest", "load_checkpoint", "save_teacher", "state_dict_bytes"]
+__all__ = ["ADAPTER_CONFIG", "ADAPTER_WEIGHTS", "CONFIG_FILE", "WEIGHTS_FILE", "apply_adapter", "checkpoint_digest", "file_digest",
+           "load_checkpoint", "save_teacher", "state_dict_bytes"]
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
+#: An unmerged LoRA adapter beside the base weights (peft's files; written by ``cachekit recover`` without --merge).
+ADAPTER_CONFIG = "adapter_config.json"
+ADAPTER_WEIGHTS = "adapter_model.safetensors"
 _CHUNK = 8 << 20  # bytes per read when hashing weights
 
 
@@ -49,6 +53,35 @@ def file_digest(path: Path) -> str:
         while chunk := f.read(_CHUNK):
             h.update(chunk)
     return h.hexdigest()
+
+
+def checkpoint_digest(directory: Path) -> str:
+    """The weights digest of a checkpoint directory: :func:`file_digest` of ``model.safetensors``, or, with an
+    unmerged LoRA adapter beside it, xxh3-128 over the three files' digests (weights, adapter config, adapter)."""
+    base = file_digest(directory / WEIGHTS_FILE)
+    if not (directory / ADAPTER_CONFIG).is_file():
+        return base
+    parts = [base, file_digest(directory / ADAPTER_CONFIG), file_digest(directory / ADAPTER_WEIGHTS)]
+    return xxhash.xxh3_128_hexdigest(" ".join(parts).encode())
+
+
+def apply_adapter(model: nn.Module, directory: Path) -> nn.Module:
+    """Apply the unmerged LoRA adapter saved in ``directory`` (if any) to ``model`` in place, frozen (peft)."""
+    if not (directory / ADAPTER_CONFIG).is_file():
+        return model
+    import warnings
+
+    if not (directory / ADAPTER_WEIGHTS).is_file():
+        raise TeacherError(f"teacher checkpoint {directory}: {ADAPTER_CONFIG} without {ADAPTER_WEIGHTS}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # peft's notice about transformers 5.5
+        from peft import PeftModel
+
+        try:
+            PeftModel.from_pretrained(model, str(directory), is_trainable=False)
+        except (ValueError, RuntimeError, KeyError, OSError) as e:
+            raise TeacherError(f"teacher checkpoint {directory}: the LoRA adapter does not fit ({str(e).splitlines()[0]})") from None
+    return model
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

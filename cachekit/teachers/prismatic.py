@@ -44,7 +44,7 @@ from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
-from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, file_digest, load_checkpoint, save_teacher, state_dict_bytes
+from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, apply_adapter, checkpoint_digest, file_digest, load_checkpoint, save_teacher, state_dict_bytes
 from .synthetic import prompt_for
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
@@ -575,13 +575,14 @@ class PrismaticTeacher(Teacher):
             except RuntimeError as e:
                 raise TeacherError(f"teacher checkpoint {self.checkpoint}: weights do not fit its config.json ({str(e).splitlines()[0]})") from None
             _rebuild_rotary(model, self.device)
+            apply_adapter(model, self.checkpoint)
         return model.eval()
 
     def weights_digest(self) -> str:
         """xxh3-128 of the safetensors bytes: streamed from the checkpoint file, or of the preset's init."""
         if self._weights_digest is None:
             if self.checkpoint is not None:
-                self._weights_digest = file_digest(self.checkpoint / WEIGHTS_FILE)
+                self._weights_digest = checkpoint_digest(self.checkpoint)
             else:
                 if not self.materialize:
                     raise TeacherError(f"{self.name} is a planning preset: it has no weights to digest")
