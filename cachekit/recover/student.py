@@ -57,9 +57,11 @@ def load_student(directory: str, objective: str) -> Any:
     """The student adapter (weights load on first use); an objective its family cannot compute is a ConfigError."""
     from ..teachers import load_teacher
 
+    from ..teachers import PrismaticTeacher
+
     student = load_teacher(directory)
-    family = getattr(student, "family", None) or student.spec.family
-    allowed = OBJECTIVES.get(family, ())
+    family = student.spec.family  # synthetic teachers: 'synthetic-oft', no trainable policy
+    allowed = OBJECTIVES.get(family, ()) if isinstance(student, PrismaticTeacher) else ()
     if objective not in allowed:
         can = f"it can compute {', '.join(allowed)}" if allowed else "it has no trainable policy"
         raise ConfigError(f"student {directory} (family {family!r}) cannot compute objective {objective!r}: {can}")
