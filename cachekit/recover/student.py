@@ -22,24 +22,10 @@ PRUNING_FILE = "pruning.json"
 
 
 def teacher_digest_of(directory: str | Path) -> str:
-    """The weights digest of the teacher a student comes from: ``pruning.json``'s ``teacher.weights_digest``,
-    or (a dense model, its own teacher) its own weights digest. ``cachekit.prune`` owns this rule;
-    this is used when that package is absent."""
-    try:
-        from ..prune import teacher_digest_of as prune_rule  # type: ignore[attr-defined]
-    except ImportError:
-        prune_rule = None
-    if prune_rule is not None:
-        return str(prune_rule(directory))
-    report = pruning_report(directory)
-    if report is not None:
-        try:
-            return str(report["teacher"]["weights_digest"])
-        except (KeyError, TypeError):
-            raise TeacherError(f"{Path(directory) / PRUNING_FILE} has no teacher.weights_digest") from None
-    from ..teachers import load_teacher
+    """The weights digest of the teacher a student comes from (:func:`cachekit.prune.teacher_digest_of`, the one rule)."""
+    from ..prune import teacher_digest_of as rule
 
-    return load_teacher(str(directory)).weights_digest()
+    return str(rule(directory))
 
 
 def pruning_report(directory: str | Path) -> dict[str, Any] | None:
