@@ -176,7 +176,8 @@ def cmd_recover(a: argparse.Namespace) -> int:
     cfg = RecoverConfig(cache=a.cache, student=a.student, objective=a.objective, out=a.out, steps=a.steps, lam=a.lam,
                         ramp_steps=a.ramp_steps, batch_size=a.batch_size, lr=a.lr, lr_decay_step=a.lr_decay_step,
                         lora_rank=a.lora_rank, lora_alpha=a.lora_alpha, full_finetune=a.full_finetune, head=a.head, seed=a.seed,
-                        num_workers=a.num_workers, save_every=a.save_every, merge=a.merge, progress=not a.quiet, resume=a.resume)
+                        num_workers=a.num_workers, cpu_threads=a.cpu_threads, save_every=a.save_every, merge=a.merge,
+                        progress=not a.quiet, resume=a.resume)
     cfg.check()  # before torch loads: bad values fail in a blink
     from .recover import recover
 
@@ -307,6 +308,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--head", choices=["train", "freeze"], help="train or freeze the action head (default: train for OFT, freeze for CogACT)")
     r.add_argument("--seed", type=int, default=0, help="seed of the data order, LoRA init and CogACT's diffusion draws (default 0)")
     r.add_argument("--num-workers", type=int, default=0, help="CacheLoader workers per rank (default 0: reads in the trainer; tiny models)")
+    r.add_argument("--cpu-threads", type=int, default=1, help="torch threads when training on the CPU (default 1, as the build: "
+                                                               "on shared cores more threads ran 10x slower; resume is bitwise with the same count)")
     r.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default 0: only at the end)")
     r.add_argument("--out", required=True, help="run directory: config, log.jsonl, checkpoints, final student")
     r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint, exactly")

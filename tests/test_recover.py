@@ -48,6 +48,11 @@ def world(tmp_path_factory):
         student = tmp / f"student-{fam}"
         shutil.copytree(teacher, student)
         out[fam] = (teacher, student, cache)
+    # the demo's path: a cache of the random toy-oft preset (6 blocks, prunable)
+    toy = str(tmp / "toy-oft.zarr")
+    build(BuildOptions(dataset=str(data), teacher="toy-oft", out=toy, num_workers=0, shard_rows=16, progress=False), log=lambda s: None)
+    save_teacher(load_teacher("toy-oft"), tmp / "toy-oft")
+    out["toy"] = (None, tmp / "toy-oft", toy)
     return out
 
 
@@ -310,3 +315,32 @@ def test_torchrun_two_ranks_average_their_own_partitions(world, tmp_path):
         for rows in firsts:
             losses.append(float(RecoveryLoss(s, distill=True).forward(ds.fetch(rows), 3.0, 0)["loss"]))
     assert logged[0]["loss"] == pytest.approx(sum(losses) / 2, rel=1e-5)
+
+
+# -- the demo's path: a toy teacher trained from its random preset's cache, then pruned and recovered ----------------
+
+
+def test_toy_teacher_trained_then_pruned_student_recovered_and_evaluated(world, tmp_path):
+    """toy-oft: SFT full fine-tuning from the preset's cache (what the demo's teachers go through), and a
+    width-pruned student of the preset (cachekit prune) recovered with SFT+KD from the same cache."""
+    from cachekit.prune import teacher_digest_of
+    from cachekit.reader import CacheReader
+    from cachekit.teachers import load_teacher
+
+    _, toy, cache = world["toy"]
+    recover_cli("--cache", cache, "--student", str(toy), "--objective", "sft", "--full-finetune", "--steps", "3",
+                "--out", str(tmp_path / "teach"), *FAST)
+    losses = [r["loss"] for r in map(json.loads, (tmp_path / "teach" / "log.jsonl").read_text().splitlines())]
+    assert len(losses) == 3 and all(np.isfinite(losses))
+    run_cli("prune", "--teacher", str(toy), "--ratio", "0.5", "--criterion", "magnitude", "--out", str(tmp_path / "pruned"), "--quiet")
+    assert teacher_digest_of(tmp_path / "pruned") == CacheReader(cache).manifest.provenance.teacher.weights_digest
+    res = json.loads(recover_cli("--cache", cache, "--student", str(tmp_path / "pruned"), "--objective", "sft+kd", "--steps", "2",
+                                 "--out", str(tmp_path / "rec"), "--merge", "--json", *FAST).stdout)
+    final = Path(res["final"])
+    assert json.loads((final / "pruning.json").read_text()) == json.loads((tmp_path / "pruned" / "pruning.json").read_text())
+    rec = json.loads((final / "recovery.json").read_text())
+    assert rec["pruning"]["nominal_ratio"] == 0.5 and rec["steps"] == 2 and rec["lora"]["merged"] is True
+    layers = load_teacher(str(final)).config.llm.layers
+    assert layers is not None and layers[1].num_attention_heads == 4
+    rep = json.loads(run_cli("eval", "--cache", cache, "--model", str(final), "--json").stdout)
+    assert rep["rows"] == CacheReader(cache).rows and rep["hidden_mse"] > 0

@@ -47,6 +47,8 @@ class RecoverConfig(BaseModel):
     head: Literal["train", "freeze"] | None = Field(None, description="Train or freeze the action head; None: the family default.")
     seed: int = Field(0, description="Seed of the data order, the LoRA init and CogACT's per-row diffusion draws.")
     num_workers: int = Field(0, description="CacheLoader worker processes per rank.")
+    cpu_threads: int = Field(1, description="torch intra-op threads when training on the CPU (1: as the build; on shared cores "
+                                            "more threads were 10x slower, and a resume is bitwise only with the same count).")
     save_every: int = Field(0, description="Checkpoint every N steps (0: only at the end).")
     merge: bool = Field(False, description="Merge LoRA into the final student's weights.")
     progress: bool = Field(True, description="Show a progress bar (rank 0).")
@@ -69,6 +71,8 @@ class RecoverConfig(BaseModel):
             out.append(f"--lr must be > 0, got {self.lr}")
         if self.lora_rank <= 0 or self.lora_alpha <= 0:
             out.append(f"--lora-rank and --lora-alpha must be > 0, got {self.lora_rank} and {self.lora_alpha}")
+        if self.cpu_threads <= 0:
+            out.append(f"--cpu-threads must be > 0, got {self.cpu_threads}")
         if self.num_workers < 0 or self.save_every < 0:
             out.append("--num-workers and --save-every must be >= 0")
         if self.lr_decay_step is not None and self.lr_decay_step <= 0:

@@ -38,7 +38,11 @@ def apply_lora(policy: nn.Module, family: str, *, rank: int, alpha: int, seed: i
     rebuilds the same model before loading its trained weights. Module names and the adapter's own
     attribute access (``policy.action_head`` ...) are unchanged.
     """
-    from peft import LoraConfig, get_peft_model
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # peft's notice about transformers 5.5
+        from peft import LoraConfig, get_peft_model
 
     cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=0.0, target_modules=LORA_TARGETS[family], bias="none")
     with torch.random.fork_rng(devices=[]):

@@ -66,6 +66,8 @@ class Recovery:
         self.student = load_student(self.raw.student, self.raw.objective)
         self.student.device = self.device
         cfg = self.config = self.raw.resolve(self.student.family).model_copy(update={"world_size": self.world})
+        if self.device.type == "cpu":
+            torch.set_num_threads(cfg.cpu_threads)
         distill = cfg.objective == "sft+kd"
         arrays = ["inputs/", "targets/", *(["teacher/hidden"] if distill else [])]
         probe = CacheDataset(cfg.cache, arrays=["targets/"])  # the manifest, for the fit check
