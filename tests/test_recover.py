@@ -261,12 +261,12 @@ def test_bad_input_is_one_line_exit_2(world, tmp_path):
     _one_line_exit_2(recover_cli("--cache", cache, "--student", str(student), "--steps", "0", "--out", str(tmp_path / "r"),
                                  "--objective", "sft", check=None), "--steps must be > 0")
     _one_line_exit_2(recover_cli("--cache", cog_cache, *base, "--objective", "sft", check=None), "'cogact' teacher", "the cache has no inputs/proprio")
-    # a student pruned from another teacher (its pruning.json names other weights)
+    # a student pruned from another teacher (toy-oft, same family and inputs) than the cache's (tiny-oft)
     other = tmp_path / "other-student"
-    shutil.copytree(student, other)
-    (other / "pruning.json").write_text(json.dumps({"format": 1, "teacher": {"weights_digest": "f" * 32}}))
+    run_cli("prune", "--teacher", str(world["toy"][1]), "--ratio", "0.5", "--criterion", "magnitude", "--out", str(other), "--quiet")
+    toy_digest = json.loads((other / "pruning.json").read_text())["teacher"]["weights_digest"]
     _one_line_exit_2(recover_cli("--cache", cache, "--student", str(other), "--objective", "sft", "--steps", "2", "--out",
-                                 str(tmp_path / "r"), check=None), "f" * 32, "comes from teacher weights")
+                                 str(tmp_path / "r"), check=None), toy_digest, "comes from teacher weights")
     # sft+kd on a cache without teacher states: the same rows and provenance, teacher/* left out
     src = CacheReader(cache)
     keep = [a for a in src.manifest.arrays if not a.name.startswith("teacher/")]

@@ -113,6 +113,7 @@ class Recovery:
             diffs = config_differences(json.loads(saved.read_text()), cfg)
             if diffs:
                 raise ResumeMismatchError(f"cannot resume {self.run}: its config differs in {len(diffs)} field(s): {'; '.join(diffs)}")
+        self._barrier()  # every rank has looked before rank 0 writes
         if self.rank == 0:
             self.run.mkdir(parents=True, exist_ok=True)
             write_json(saved, cfg.model_dump(mode="json"))
