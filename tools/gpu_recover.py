@@ -74,12 +74,17 @@ def main() -> int:
     p.add_argument("--lora-rank", type=int, default=32, help="LoRA rank (default 32)")
     a = p.parse_args()
 
+    import warnings
+
+    warnings.filterwarnings("ignore", category=FutureWarning)  # peft's notice about transformers 5.5
     from cachekit.recover.lora import apply_lora, set_trainable
     from cachekit.recover.losses import RecoveryLoss
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda", torch.cuda.current_device()) if torch.cuda.is_available() else torch.device("cpu")
+    if device.type == "cpu":
+        torch.set_num_threads(1)  # as cachekit recover's default on the CPU
     t0 = time.perf_counter()
     s = student(a.size, a.ratio, device)
     policy = s.model

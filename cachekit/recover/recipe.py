@@ -101,8 +101,11 @@ class Recovery:
             raise ConfigError(f"the cache has {len(self.dataset)} rows: not one full batch of {cfg.batch_size} per rank "
                               f"({self.world} rank(s)); lower --batch-size")
         self.step, self.epoch, self._iter = 0, 0, None
-        if cfg.resume and (ckpt := latest_checkpoint(self.run)) is not None:
+        ckpt = latest_checkpoint(self.run) if cfg.resume else None
+        if ckpt is not None:
             self._restore(ckpt)
+        elif self.rank == 0 and (self.run / "log.jsonl").is_file():  # a resume with no checkpoint yet starts over
+            (self.run / "log.jsonl").unlink()
         return self
 
     def _prepare_run_dir(self) -> None:

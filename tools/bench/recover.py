@@ -68,6 +68,9 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=3, help="rounds (default 3)")
     a = p.parse_args()
 
+    import warnings
+
+    warnings.filterwarnings("ignore", category=FutureWarning)  # peft's notice about transformers 5.5
     from cachekit.recover.config import RecoverConfig
     from cachekit.recover.recipe import Recovery
     from cachekit.teachers import load_teacher
