@@ -344,3 +344,17 @@ def test_toy_teacher_trained_then_pruned_student_recovered_and_evaluated(world, 
     assert layers is not None and layers[1].num_attention_heads == 4
     rep = json.loads(run_cli("eval", "--cache", cache, "--model", str(final), "--json").stdout)
     assert rep["rows"] == CacheReader(cache).rows and rep["hidden_mse"] > 0
+
+
+def test_recover_streams_the_cache_from_cachekit_serve(world, tmp_path):
+    """--cache http://.../objects/ (cachekit serve): the same run, the same losses as from the local path."""
+    from cachekit.server import ServerConfig
+
+    from ._factories import live_server
+
+    _, student, cache = world["oft"]
+    args = ("--student", str(student), "--objective", "sft+kd", "--steps", "2", *FAST)
+    recover_cli("--cache", cache, *args, "--out", str(tmp_path / "local"))
+    with live_server(ServerConfig(root=Path(cache).parent, port=0)) as url:
+        recover_cli("--cache", f"{url}/v1/caches/{Path(cache).name}/objects/", *args, "--out", str(tmp_path / "http"))
+    assert log_terms(tmp_path / "http") == log_terms(tmp_path / "local")
