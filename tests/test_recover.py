@@ -152,6 +152,14 @@ def test_resume_continues_bitwise(world, fam, tmp_path):
     for f in ("model.safetensors", "adapter_model.safetensors"):
         assert (tmp_path / "a" / "final" / f).read_bytes() == (tmp_path / "b" / "final" / f).read_bytes(), f
     assert len(list((tmp_path / "a" / "checkpoints").iterdir())) == 1
+    from cachekit.teachers import load_teacher
+
+    before, after = load_teacher(str(student)).model.state_dict(), load_teacher(str(tmp_path / "a" / "final")).model.state_dict()
+    head = [k for k in before if k.startswith("action_head" if fam == "oft" else "action_model")]
+    assert head and all(torch.equal(before[k], after[k]) == (fam == "cogact") for k in head)  # OFT trains its head, CogACT freezes it
+    # an unmerged final cannot be a student again (its adapter would be stacked under new ones)
+    _one_line_exit_2(recover_cli("--cache", cache, "--student", str(tmp_path / "a" / "final"), "--objective", "sft", "--steps", "1",
+                                 "--out", str(tmp_path / "c"), check=None), "unmerged LoRA adapter")
 
 
 def test_sft_full_finetune_never_opens_the_teacher_and_writes_a_loadable_student(world, tmp_path):

@@ -4,7 +4,8 @@
 CogACT, the paper's values; the head: trained for OFT, frozen for CogACT). The resolved config is
 written to the run directory as ``config.json``; ``--resume`` compares it field by field with the
 new one (:func:`config_differences`) -- only ``steps`` (the run may be extended), ``save_every``,
-``merge``, ``progress`` and ``resume`` itself may change.
+``merge``, ``progress``, ``resume`` itself, ``out`` (a moved run directory) and ``cache`` (the same
+cache at another location: the loader's saved position checks its fingerprint) may change.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ DEFAULT_LAMBDA = {"oft": 3.0, "cogact": 2.0}
 #: Head training per family: OFT's head is trained (upstream trains it), CogACT's pretrained DiT is frozen.
 DEFAULT_HEAD = {"oft": "train", "cogact": "freeze"}
 #: Fields a resumed run may set differently from the run it continues.
-MAY_CHANGE_ON_RESUME = frozenset({"steps", "save_every", "merge", "progress", "resume"})
+MAY_CHANGE_ON_RESUME = frozenset({"steps", "save_every", "merge", "progress", "resume", "out", "cache"})
 
 
 class RecoverConfig(BaseModel):

@@ -45,6 +45,9 @@ def load_student(directory: str, objective: str) -> Any:
 
     from ..teachers import PrismaticTeacher
 
+    if (Path(directory) / "adapter_config.json").is_file():
+        raise ConfigError(f"student {directory} holds an unmerged LoRA adapter: recover from a merged one "
+                          "(cachekit recover --merge) so the new adapters start from its full weights")
     student = load_teacher(directory)
     family = student.spec.family  # synthetic teachers: 'synthetic-oft', no trainable policy
     allowed = OBJECTIVES.get(family, ()) if isinstance(student, PrismaticTeacher) else ()
