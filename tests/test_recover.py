@@ -291,6 +291,8 @@ def test_bad_input_is_one_line_exit_2(world, tmp_path):
                                  str(tmp_path / "r"), "--resume", "--lr", "1e-3", "--batch-size", "2", "--quiet", check=None),
                      "3 field(s)", "lr: 0.0005 -> 0.001", "batch_size: 4 -> 2", "lora_rank: 4 -> 32")
     _one_line_exit_2(recover_cli("--cache", bare, *base, "--objective", "sft", check=None), "pass --resume")
+    # --cache may move on resume, but only to the same cache: the loader's saved position names the fingerprint
+    _one_line_exit_2(recover_cli("--cache", cache, *base, "--objective", "sft", "--resume", check=None), "fingerprint")
 
 
 # -- torchrun ------------------------------------------------------------------------------------------------------
