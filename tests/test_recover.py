@@ -221,11 +221,13 @@ def test_unmerged_and_merged_finals_load_and_compute_the_trained_model(world, tm
     assert load_teacher(str(u)).weights_digest() != load_teacher(str(m)).weights_digest()
 
 
-def test_eval_compares_model_and_teacher_on_the_same_rows(world):
-    """The teacher evaluated on its own cache: its predictions are the cached ones; errors match an independent numpy reading."""
+@pytest.mark.parametrize("fam", FAMILIES)
+def test_eval_compares_model_and_teacher_on_the_same_rows(world, fam):
+    """The teacher evaluated on its own cache: its predictions are the cached ones (CogACT: from the same seeded
+    noise); the errors match an independent numpy reading of the cache."""
     from cachekit.reader import CacheReader
 
-    teacher, _, cache = world["oft"]
+    teacher, _, cache = world[fam]
     rep = json.loads(run_cli("eval", "--cache", cache, "--model", str(teacher), "--json").stdout)
     r = CacheReader(cache)
     got = r.read_rows(0, r.rows, ["targets/actions", "teacher/actions", "targets/action_is_pad"])
