@@ -115,7 +115,7 @@ def teacher_digest_of(directory: str | Path) -> str:
     """The weights digest of the teacher a student distils from (what a cache's ``provenance.teacher.weights_digest``
     must equal): ``pruning.json``'s ``teacher.weights_digest`` when the directory has one; otherwise the model is
     its own teacher and this is its own weights digest. A built-in preset name (``toy-oft``) is its own teacher too."""
-    from ..teachers.checkpoint import WEIGHTS_FILE, file_digest
+    from ..teachers.checkpoint import WEIGHTS_FILE, checkpoint_digest
 
     d = Path(directory)
     if not d.is_dir():
@@ -130,7 +130,7 @@ def teacher_digest_of(directory: str | Path) -> str:
         return rec.teacher.weights_digest
     if not (d / WEIGHTS_FILE).is_file():
         raise TeacherError(f"student directory {d} has no {WEIGHTS_FILE} and no {PRUNING_FILE}: not a checkpoint")
-    return file_digest(d / WEIGHTS_FILE)
+    return checkpoint_digest(d)  # with an unmerged LoRA adapter beside the weights, it counts too
 
 
 # -- physical pruning ----------------------------------------------------------------------------------
