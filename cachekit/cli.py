@@ -169,6 +169,79 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a.out, fresh=a.fresh)
 
 
+# -- closed loop: rollout, stats, bench-latency (cachekit.loop) ------------------------------------
+
+
+def cmd_rollout(a: argparse.Namespace) -> int:
+    """Closed-loop episodes of one model from a seeded list of initial states; outcomes as CSV and JSON."""
+    from .loop.policy import load_policy
+    from .loop.rollout import rollout, write_outcomes
+
+    policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device)
+    rep = rollout(policy, env=a.env, episodes=a.episodes, variants=a.variants, seed=a.seed, max_steps=a.max_steps,
+                  progress=not a.quiet)
+    js, cs = write_outcomes(rep, a.out)
+    _emit(rep.to_json(), a.json, f"{rep.model} on {rep.env}: {sum(o.success for o in rep.outcomes)}/{len(rep.outcomes)} "
+          f"successful ({100 * rep.success_rate:.1f}%) in {rep.wall_s:.1f} s; outcomes in {js} and {cs}")
+    return 0
+
+
+def cmd_stats(a: argparse.Namespace) -> int:
+    """Paired comparison of two outcome files: McNemar's exact test, optionally the clustered t-test."""
+    from .loop.stats import compare_files, format_stats
+
+    s = compare_files(a.a, a.b, clustered=a.clustered)
+    _emit(s.to_json(), a.json, format_stats(s))
+    return 0
+
+
+def cmd_bench_latency(a: argparse.Namespace) -> int:
+    """Latency and memory of one full policy query, and the teacher-to-student ratios."""
+    from .loop.latency import bench_latency, format_latency
+
+    rep = bench_latency(a.model, teacher=a.teacher, batch=a.batch, device=a.device, passes=a.passes, repeats=a.repeats,
+                        warmup=a.warmup, threads=a.threads)
+    _emit(rep.to_json(), a.json, format_latency(rep))
+    return 0
+
+
+def _loop_parsers(sub: Any) -> None:
+    r = sub.add_parser("rollout", help="closed-loop episodes of a model (or the scripted expert) from seeded initial states")
+    r.add_argument("--model", required=True, help="model directory (teacher, pruned or recovered student) or 'expert' (the toy world's scripted expert)")
+    r.add_argument("--env", default="toy", help="world: toy (default, embedded), or a LIBERO suite (libero_10, libero_spatial, ...; needs hf-libero and its assets)")
+    r.add_argument("--episodes", type=int, default=50, help="initial states (default 50); N x K episodes in all")
+    r.add_argument("--variants", type=int, default=1, help="variants per initial state, K (toy: target colours, at most 4; default 1); clusters for stats --clustered")
+    r.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0); the same seed pairs the episodes of two models")
+    r.add_argument("--stats", help="cache (or LeRobot dataset) whose action/proprio normalization the model was trained with "
+                                   "(default: the model directory's dataset_statistics.json)")
+    r.add_argument("--execute", type=int, help="steps of each chunk executed open loop before the next query (default: the whole chunk, as OFT deploys)")
+    r.add_argument("--max-steps", type=int, help="episode cap (default: the world's; 60 for toy, the toy dataset's cap)")
+    r.add_argument("--device", help="torch device of the model (default: the current GPU, else the CPU)")
+    r.add_argument("--out", required=True, help="outcomes: writes OUT.json and OUT.csv (a .json/.csv suffix is replaced)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--json", action="store_true", help="print the outcomes as JSON")
+    r.set_defaults(func=cmd_rollout)
+
+    st = sub.add_parser("stats", help="paired comparison of two rollouts: McNemar's exact test (and --clustered t-test)")
+    st.add_argument("a", help="outcomes of A (the reference, e.g. the teacher): .json or .csv from cachekit rollout")
+    st.add_argument("b", help="outcomes of B, rolled out with the same --episodes/--variants/--seed")
+    st.add_argument("--clustered", action="store_true", help="also a one-sample t-test on per-initial-state mean differences (needs --variants > 1 to mean more than McNemar)")
+    st.add_argument("--json", action="store_true", help="print JSON")
+    st.set_defaults(func=cmd_stats)
+
+    bl = sub.add_parser("bench-latency", help="latency and peak memory of one policy query (inputs -> action chunk), student vs teacher")
+    bl.add_argument("--model", required=True, help="model directory to measure")
+    bl.add_argument("--teacher", help="teacher directory measured the same way, for the speed ratio and retained parameters")
+    bl.add_argument("--batch", type=int, default=1, help="rows per query (default 1: a robot's single observation, as the paper reports)")
+    bl.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    bl.add_argument("--passes", type=int, default=100, help="queries per timed batch (default 100, the paper's)")
+    bl.add_argument("--repeats", type=int, default=5, help="timed batches; the minimum mean is reported (default 5)")
+    bl.add_argument("--warmup", type=int, default=10, help="untimed queries first (default 10: allocator and kernels warm)")
+    bl.add_argument("--threads", type=int, help="torch intra-op CPU threads (default: torch's; on a shared machine 1 is far steadier)")
+    bl.add_argument("--json", action="store_true", help="print JSON")
+    bl.set_defaults(func=cmd_bench_latency)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cachekit", description="Teacher caches for offline VLA recovery: build, verify, read, serve.")
     p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
@@ -253,6 +326,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")
     m.add_argument("--fresh", action="store_true", help="delete --out first and rebuild everything")
     m.set_defaults(func=cmd_demo)
+    _loop_parsers(sub)
     return p
 
 
