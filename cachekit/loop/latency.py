@@ -10,15 +10,16 @@ Latency is the paper's statistic: ``repeats`` batches of ``passes`` (default 100
 ``warmup`` queries, the minimum over the batches of the mean per query (the minimum is the least
 disturbed by other work on the machine). Memory: on CUDA the peak of
 ``torch.cuda.max_memory_allocated`` over the timed passes (weights included); on the CPU the
-process's resident set after the passes minus before the model was loaded (weights plus what the
-allocator keeps), read from ``/proc/self/statm``. Parameters: the language backbone's, embeddings
-and LM head included -- what width pruning shrinks and what effective reduction counts.
+process's memory growth from loading the weights to the end of the passes (weights plus
+activations at their peak): the peak resident set (``VmHWM``, reset through
+``/proc/self/clear_refs`` after freed heap is returned with ``malloc_trim``) minus the resident set
+before the weights load. Parameters: the language backbone's, embeddings and LM head included -- what width pruning shrinks and what effective reduction counts.
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
-import os
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -68,9 +69,26 @@ class LatencyReport:
                 "speedup": self.speedup, "retained_params": self.retained_params}
 
 
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+def _status_bytes(field: str) -> int:
+    """``VmRSS`` (resident now) or ``VmHWM`` (resident peak) of this process, from /proc/self/status."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+def _release_and_reset_peak() -> int:
+    """Return freed heap to the OS (glibc ``malloc_trim``), reset the peak-RSS mark; the resident bytes now."""
+    import ctypes
+    import ctypes.util
+
+    gc.collect()
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    with contextlib.suppress(OSError), open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # Linux >= 4.0: VmHWM := VmRSS
+    return _status_bytes("VmRSS")
 
 
 def _inputs(teacher: Any, batch: int) -> dict[str, Any]:
@@ -114,10 +132,9 @@ def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 10
         if int(threads) != threads or threads < 1:
             raise ConfigError(f"--threads must be a positive integer, got {threads!r}")
         torch.set_num_threads(int(threads))
-    gc.collect()
-    rss0 = _rss_bytes()
-    teacher = load_checkpoint(model, device=device)
+    teacher = load_checkpoint(model, device=device)  # imports transformers/timm and checks shapes: not the model's memory
     inputs = _inputs(teacher, int(batch))
+    rss0 = _release_and_reset_peak() if not cuda else 0
     net = teacher.model  # weights load here, outside the timing
     params = sum(p.numel() for p in net.language_model.parameters())
     for _ in range(int(warmup)):
@@ -131,7 +148,7 @@ def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 10
         for _ in range(int(passes)):
             teacher.forward(inputs)  # returns host tensors: the device is synchronized each query
         means.append((time.perf_counter() - t0) / int(passes) * 1e3)
-    peak = torch.cuda.max_memory_allocated() if cuda else max(_rss_bytes() - rss0, 0)
+    peak = torch.cuda.max_memory_allocated() if cuda else max(_status_bytes("VmHWM") - rss0, 0)
     out = ModelLatency(model=str(model), family=teacher.family, device=device, batch=int(batch), latency_ms=min(means),
                        median_ms=float(np.median(means)), max_ms=max(means), peak_memory_mb=peak / 2**20, backbone_params=int(params))
     del teacher, net, inputs
@@ -143,15 +160,28 @@ def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 10
 
 def bench_latency(model: str, *, teacher: str | None = None, batch: int = 1, device: str = "cpu", passes: int = 100,
                   repeats: int = 5, warmup: int = 10, threads: int | None = None) -> LatencyReport:
-    """Measure ``model`` and, when given, ``teacher`` one after the other in this process (same settings)."""
+    """Measure ``model`` and, when given, ``teacher``, one after the other with the same settings (on the CPU each
+    in its own process, so that their memory growths do not overlap)."""
+    from ..teachers.checkpoint import load_checkpoint
+
     kw = dict(batch=batch, device=device, passes=passes, repeats=repeats, warmup=warmup, threads=threads)
-    student = measure(model, **kw)
-    if teacher is None:
-        return LatencyReport(student=student)
-    other = measure(teacher, **kw)
-    if other.family != student.family:
-        raise ConfigError(f"--teacher {teacher} is a {other.family} model, --model {model} a {student.family} one")
-    return LatencyReport(student=student, teacher=other)
+    if teacher is not None:  # configs only (no weights): refuse a mismatch before measuring anything
+        fam_s, fam_t = load_checkpoint(model, device="cpu").family, load_checkpoint(teacher, device="cpu").family
+        if fam_s != fam_t:
+            raise ConfigError(f"--teacher {teacher} is a {fam_t} model, --model {model} a {fam_s} one")
+    run = _isolated if device == "cpu" and teacher is not None else measure
+    student = run(model, **kw)
+    return LatencyReport(student=student, teacher=run(teacher, **kw) if teacher is not None else None)
+
+
+def _isolated(model: str, **kw: Any) -> ModelLatency:
+    """:func:`measure` in a fresh process: on the CPU freed heap stays mapped, so a second model measured
+    in the same process would reuse the first one's pages and show almost no memory growth."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(measure, model, **kw).result()
 
 
 def format_latency(r: LatencyReport) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..errors import ConfigError, TeacherError
 
-__all__ = ["EXPERT", "ExpertPolicy", "ModelPolicy", "Policy", "load_policy", "load_statistics", "observation_row", "query_batch"]
+__all__ = ["EXPERT", "ExpertPolicy", "ModelPolicy", "Policy", "load_policy", "load_statistics", "observation_row", "query_batch", "unnormalize"]
 
 #: ``--model`` value naming the toy world's scripted expert.
 EXPERT = "expert"
@@ -89,6 +89,20 @@ def query_batch(teacher: Any, rows: list[Any]) -> dict[str, Any]:
     return {k: torch.from_numpy(np.stack([p[k] for p in prepared])) for k in prepared[0] if k.startswith("inputs/")}
 
 
+def unnormalize(teacher: Any, normalized: np.ndarray) -> np.ndarray:
+    """A normalized (..., 7) chunk back in the dataset's action space, the gripper binarized.
+
+    ``ActionNormalizer.inverse`` on the arm dimensions; with the ``clip_invert`` gripper (the model
+    predicts ``1 - clip(g, 0, 1)``: ~1 open, ~0 closed) upstream OFT's ``normalize_gripper_action``
+    (binarize at 0.5) and ``invert_gripper_action``: +1 (close) below 0.5, else -1 (open).
+    """
+    normalized = np.asarray(normalized, np.float32)
+    actions = teacher.normalizer.inverse(normalized)
+    if teacher.config.gripper == "clip_invert":
+        actions[..., -1] = np.where(normalized[..., -1] < 0.5, 1.0, -1.0)
+    return actions.astype(np.float32)
+
+
 @dataclass
 class ModelPolicy:
     """A teacher-family model directory (teacher, pruned student, recovered student) run as deployed."""
@@ -107,11 +121,7 @@ class ModelPolicy:
         t = self.teacher
         H = t.config.action_horizon
         batch = query_batch(t, [observation_row(observation, task, task_index, H, step)])
-        normalized = t.forward(batch)["teacher/actions"][0].numpy()
-        actions = t.normalizer.inverse(normalized)
-        if t.config.gripper == "clip_invert":  # predicted 1 - clip(g, 0, 1): ~1 open, ~0 closed
-            actions[:, -1] = np.where(normalized[:, -1] < 0.5, 1.0, -1.0)
-        return actions.astype(np.float32)
+        return unnormalize(t, t.forward(batch)["teacher/actions"][0].numpy())
 
     def act(self, env: Any, observation: dict[str, np.ndarray], step: int) -> np.ndarray:
         """The next queued action; a new query when the executed part of the chunk is used up."""

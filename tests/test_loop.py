@@ -1,0 +1,261 @@
+"""Closed loop: rollouts (pairing, determinism, the deployed action path), paired statistics, latency."""
+
+from __future__ import annotations
+
+import json
+import math
+from math import comb
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cachekit.errors import ConfigError
+from cachekit.loop.rollout import Outcome, initial_state_seed, read_outcomes, rollout, write_outcomes
+from cachekit.loop.stats import compare, stars
+from tests.conftest import run_cli
+
+
+def outcomes(successes: list[int], *, variants: int = 1, seed: int = 0) -> list[Outcome]:
+    """Outcome rows with the given successes, initial state i // variants, variant i % variants."""
+    return [Outcome(episode=i, initial_state=i // variants, variant=i % variants, task=f"t{i % variants}",
+                    seed=initial_state_seed(seed, i // variants), success=bool(s), steps=5, wall_s=0.0)
+            for i, s in enumerate(successes)]
+
+
+def pair(only_a: int, only_b: int, both: int = 3, neither: int = 2) -> tuple[list[Outcome], list[Outcome]]:
+    a = [1] * only_a + [0] * only_b + [1] * both + [0] * neither
+    b = [0] * only_a + [1] * only_b + [1] * both + [0] * neither
+    return outcomes(a), outcomes(b)
+
+
+# -- statistics ----------------------------------------------------------------------------------
+
+
+def exact_mcnemar(b: int, c: int) -> float:
+    """Two-sided exact binomial p by hand: twice the smaller tail of Binomial(b + c, 1/2), capped at 1."""
+    n = b + c
+    tail = sum(comb(n, k) for k in range(min(b, c) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+@pytest.mark.parametrize(("only_a", "only_b", "expected"), [(2, 8, 112 / 1024), (0, 6, 2 / 64), (0, 12, 2 / 4096), (5, 5, 1.0), (7, 1, 18 / 256)])
+def test_mcnemar_exact_against_binomial_sums(only_a, only_b, expected):
+    a, b = pair(only_a, only_b)
+    s = compare(a, b)
+    assert (s.only_a, s.only_b) == (only_a, only_b)
+    assert s.p_mcnemar == pytest.approx(expected, rel=1e-12)
+    assert s.p_mcnemar == pytest.approx(exact_mcnemar(only_a, only_b), rel=1e-12)
+    n = only_a + only_b + 5
+    assert s.episodes == n and s.success_a == only_a + 3 and s.success_b == only_b + 3
+    assert s.diff_points == pytest.approx(100 * (only_b - only_a) / n)
+
+
+def test_no_discordant_pairs_is_p_one():
+    a, b = pair(0, 0)
+    assert compare(a, b).p_mcnemar == 1.0
+
+
+def test_stars_thresholds():
+    assert [stars(p) for p in (0.2, 0.05, 0.049, 0.01, 0.0099, 0.001, 0.00099, float("nan"))] == ["", "", "*", "*", "**", "**", "***", ""]
+
+
+def t3_two_sided(t: float) -> float:
+    """Two-sided p of Student's t with 3 degrees of freedom, from its closed-form CDF."""
+    x = abs(t) / math.sqrt(3)
+    cdf = 0.5 + (x / (1 + x * x) + math.atan(x)) / math.pi
+    return 2 * (1 - cdf)
+
+
+def test_clustered_t_test_against_formula():
+    # 4 initial states x 2 variants; B - A per cluster: +0.5, 0, +1, +0.5
+    a = outcomes([0, 1, 1, 1, 0, 0, 0, 1], variants=2)
+    b = outcomes([1, 1, 1, 1, 1, 1, 1, 1], variants=2)
+    diffs = [0.5, 0.0, 1.0, 0.5]
+    mean = sum(diffs) / 4
+    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / 3)
+    t = mean / (sd / math.sqrt(4))
+    s = compare(a, b, clustered=True)
+    assert s.clusters == 4 and s.mean_cluster_diff == pytest.approx(0.5)
+    assert s.t == pytest.approx(t, rel=1e-12) and s.t == pytest.approx(math.sqrt(6), rel=1e-12)
+    assert s.p_clustered == pytest.approx(t3_two_sided(t), rel=1e-9)
+    assert s.p == s.p_clustered  # the clustered p is the one reported and starred
+    assert s.p_mcnemar == pytest.approx(exact_mcnemar(0, 4))
+
+
+def test_clustered_degenerate_differences():
+    same = outcomes([1, 0, 1, 0], variants=2)
+    assert (compare(same, same, clustered=True).t, compare(same, same, clustered=True).p_clustered) == (0.0, 1.0)
+    up = compare(outcomes([0, 0, 0, 0], variants=2), outcomes([1, 1, 1, 1], variants=2), clustered=True)
+    assert up.t == math.inf and up.p_clustered == 0.0
+    with pytest.raises(ConfigError, match="at least 2 initial states"):
+        compare(outcomes([0, 1], variants=2), outcomes([1, 1], variants=2), clustered=True)
+
+
+def test_unpaired_files_are_refused_naming_the_first_mismatch(tmp_path):
+    a = outcomes([1, 0, 1])
+    b = outcomes([1, 0, 1], seed=1)
+    with pytest.raises(ConfigError, match=r"do not pair: episode 0 is initial state 0 variant 0 \(seed \d+"):
+        compare(a, b)
+    with pytest.raises(ConfigError, match="3 vs 2 episodes"):
+        compare(a, a[:2])
+
+
+def test_stats_cli_files_json_and_errors(tmp_path):
+    from cachekit.loop.rollout import RolloutReport
+
+    a, b = pair(0, 6)
+    pa, pb = tmp_path / "a", tmp_path / "b"
+    write_outcomes(RolloutReport(model="A", env="toy", seed=0, episodes=11, variants=1, max_steps=5, outcomes=a), pa)
+    write_outcomes(RolloutReport(model="B", env="toy", seed=0, episodes=11, variants=1, max_steps=5, outcomes=b), pb)
+    assert read_outcomes(tmp_path / "a.csv") == read_outcomes(tmp_path / "a.json") == a
+    out = json.loads(run_cli("stats", str(tmp_path / "a.json"), str(tmp_path / "b.csv"), "--json").stdout)
+    assert out["p"] == pytest.approx(2 / 64) and out["stars"] == "*" and out["test"] == "McNemar exact"
+    text = run_cli("stats", str(tmp_path / "a.json"), str(tmp_path / "b.json")).stdout
+    assert "+54.5 points" in text and "p = 0.03125 *" in text
+    write_outcomes(RolloutReport(model="C", env="toy", seed=1, episodes=11, variants=1, max_steps=5, outcomes=outcomes([1] * 11, seed=1)),
+                   tmp_path / "c")
+    bad = run_cli("stats", str(tmp_path / "a.json"), str(tmp_path / "c.json"), check=2)
+    assert "do not pair: episode 0" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    (tmp_path / "junk.json").write_text("{}")
+    assert "not an outcomes file" in run_cli("stats", str(tmp_path / "junk.json"), str(tmp_path / "a.json"), check=2).stderr
+
+
+# -- rollouts --------------------------------------------------------------------------------------
+
+
+def without_time(report) -> list[tuple]:
+    return [(o.episode, o.initial_state, o.variant, o.task, o.seed, o.success, o.steps) for o in report.outcomes]
+
+
+def test_expert_rollout_is_deterministic_paired_and_held_out():
+    from cachekit.loop.policy import ExpertPolicy
+    from cachekit.toy import episode_seed
+
+    r1 = rollout(ExpertPolicy(), episodes=6, variants=4, seed=3, progress=False)
+    r2 = rollout(ExpertPolicy(), episodes=6, variants=4, seed=3, progress=False)
+    assert without_time(r1) == without_time(r2)
+    assert r1.success_rate == 1.0  # the scripted expert solves every episode of the toy world
+    assert [(o.initial_state, o.variant) for o in r1.outcomes] == [(i, v) for i in range(6) for v in range(4)]
+    assert len({o.task for o in r1.outcomes[:4]}) == 4  # the variants of one initial state name the 4 colours
+    assert len({o.seed for o in r1.outcomes}) == 6
+    training = {episode_seed(s, k) for s in range(4) for k in range(64)}
+    assert not training & {o.seed for o in r1.outcomes}
+    other = rollout(ExpertPolicy(), episodes=6, variants=4, seed=4, progress=False)
+    assert {o.seed for o in other.outcomes}.isdisjoint({o.seed for o in r1.outcomes})
+
+
+@pytest.fixture(scope="module")
+def oft_model(toy_root, tmp_path_factory) -> tuple[Path, Path]:
+    """tiny-oft saved as a checkpoint, and a cache of the toy dataset built with it (its statistics)."""
+    d = tmp_path_factory.mktemp("oft")
+    run_cli("init-teacher", "tiny-oft", str(d / "model"))
+    run_cli("build", "--dataset", str(toy_root), "--teacher", str(d / "model"), "--out", str(d / "cache.zarr"), "--quiet",
+            "--num-workers", "0", "--shard-rows", "64")
+    return d / "model", d / "cache.zarr"
+
+
+def test_unnormalize_inverts_the_targets(oft_model, toy_root):
+    """A prepared row's normalized targets, mapped back, are the dataset's own actions (inside q01..q99)."""
+    from cachekit.loop.policy import load_policy, observation_row, unnormalize
+    from cachekit.toy import load_toy_dataset
+
+    model, cache = oft_model
+    policy = load_policy(str(model), stats=str(cache))
+    t = policy.teacher
+    data = load_toy_dataset(toy_root).hf_dataset.data
+    raw = np.asarray(data.column("action").combine_chunks().flatten(), np.float32).reshape(len(data), -1)[:8]
+    obs = {"image": np.zeros((64, 64, 3), np.uint8), "wrist_image": np.zeros((64, 64, 3), np.uint8), "state": np.zeros(8, np.float32)}
+    row = observation_row(obs, "move to the red target", 0, 8, 0)
+    row = type(row)(**{**row.__dict__, "actions": raw})
+    back = unnormalize(t, t.prepare(row)["targets/actions"])
+    lo, hi = np.asarray(t.normalizer.q01), np.asarray(t.normalizer.q99)
+    inside = (raw[:, :2] >= lo[:2]) & (raw[:, :2] <= hi[:2])
+    np.testing.assert_allclose(back[:, :2][inside], raw[:, :2][inside], atol=1e-6)
+    np.testing.assert_array_equal(back[:, 6], raw[:, 6])  # the gripper, -1 open / +1 closed, exactly
+    assert set(np.unique(raw[:, 6])) <= {-1.0, 1.0}
+
+
+@pytest.mark.parametrize("execute", [None, 3])
+def test_model_rollout_pairs_and_repeats(oft_model, tmp_path, execute):
+    model, cache = oft_model
+    args = ["rollout", "--model", str(model), "--stats", str(cache), "--episodes", "2", "--variants", "2", "--max-steps", "6",
+            "--seed", "5", "--quiet", "--json"] + (["--execute", str(execute)] if execute else [])
+    r1 = json.loads(run_cli(*args, "--out", str(tmp_path / "m1")).stdout)
+    r2 = json.loads(run_cli(*args, "--out", str(tmp_path / "m2.json")).stdout)
+    strip = [{k: v for k, v in o.items() if k != "wall_s"} for o in r1["outcomes"]]
+    assert strip == [{k: v for k, v in o.items() if k != "wall_s"} for o in r2["outcomes"]]
+    assert all(o["steps"] == 6 and not o["success"] for o in r1["outcomes"])  # random weights never reach a target
+    expert = json.loads(run_cli("rollout", "--model", "expert", "--episodes", "2", "--variants", "2", "--seed", "5", "--quiet",
+                                "--json", "--out", str(tmp_path / "e")).stdout)
+    assert [(o["initial_state"], o["variant"], o["seed"], o["task"]) for o in expert["outcomes"]] == \
+        [(o["initial_state"], o["variant"], o["seed"], o["task"]) for o in r1["outcomes"]]
+    s = json.loads(run_cli("stats", str(tmp_path / "e.json"), str(tmp_path / "m1.csv"), "--clustered", "--json").stdout)
+    assert (s["only_a"], s["only_b"], s["diff_points"]) == (4, 0, -100.0)
+
+
+def test_model_actions_follow_the_chunk(oft_model):
+    """Queued actions are the chunk's first ``execute`` steps; the next step queries again."""
+    from cachekit.loop.policy import load_policy
+    from cachekit.toy import ToyEnv
+
+    model, cache = oft_model
+    policy = load_policy(str(model), stats=str(cache), execute=3)
+    env = ToyEnv()
+    obs = env.reset(7, 1)
+    chunk = policy.chunk(obs, env.task, env.task_index, 0)
+    assert chunk.shape == (8, 7) and set(np.unique(chunk[:, 6])) <= {-1.0, 1.0}
+    got = [policy.act(env, obs, s) for s in range(3)]
+    np.testing.assert_array_equal(np.stack(got), chunk[:3])
+    assert not policy._queue
+
+
+def test_rollout_errors(oft_model, tmp_path):
+    model, cache = oft_model
+    out = str(tmp_path / "x")
+    cases = [
+        (["--model", "expert", "--variants", "5"], "--variants must be in [1, 4]"),
+        (["--model", "expert", "--episodes", "0"], "--episodes must be a positive integer"),
+        (["--model", str(tmp_path / "missing")], "not a model directory"),
+        (["--model", str(model)], "pass --stats CACHE"),
+        (["--model", str(model), "--stats", str(cache), "--execute", "9"], "--execute must be in [1, 8]"),
+        (["--model", "expert", "--env", "mars"], "unknown world"),
+        (["--model", "expert", "--env", "libero_10"], "LIBERO rollouts need hf-libero"),
+    ]
+    for args, msg in cases:
+        proc = run_cli("rollout", *args, "--out", out, "--quiet", check=2)
+        assert msg in proc.stderr, (args, proc.stderr)
+        assert len(proc.stderr.strip().splitlines()) == 1
+
+
+# -- latency ---------------------------------------------------------------------------------------
+
+
+def llama_params(V: int, D: int, I: int, L: int) -> int:
+    """Llama parameters by hand: embeddings + L x (q, k, v, o, gate, up, down, 2 norms) + final norm + LM head."""
+    return V * D + L * (4 * D * D + 3 * D * I + 2 * D) + D + V * D
+
+
+def test_bench_latency_on_tiny_models(oft_model, tmp_path):
+    model, _ = oft_model
+    rep = json.loads(run_cli("bench-latency", "--model", str(model), "--teacher", str(model), "--passes", "2", "--repeats", "2",
+                             "--warmup", "1", "--threads", "1", "--json").stdout)
+    s, t = rep["student"], rep["teacher"]
+    assert s["backbone_params"] == t["backbone_params"] == llama_params(128, 64, 172, 2) == 115_520
+    assert rep["retained_params"] == 1.0
+    assert rep["speedup"] == pytest.approx(t["latency_ms"] / s["latency_ms"])
+    assert 0 < s["latency_ms"] <= s["median_ms"] <= s["max_ms"] and s["family"] == "oft" and s["batch"] == 1
+    assert s["peak_memory_mb"] > 0.4  # the weights alone: 115,520 backbone params and the rest, float32
+
+
+def test_bench_latency_cogact_and_errors(tmp_path, oft_model):
+    run_cli("init-teacher", "tiny-cogact", str(tmp_path / "cogact"))
+    text = run_cli("bench-latency", "--model", str(tmp_path / "cogact"), "--passes", "1", "--repeats", "1", "--warmup", "0",
+                   "--batch", "2").stdout
+    assert "cogact, batch 2, cpu" in text
+    model, _ = oft_model
+    for args, msg in [(["--model", str(model), "--teacher", str(tmp_path / "cogact")], "is a cogact model"),
+                      (["--model", str(model), "--device", "tpu"], "--device must be cpu or cuda"),
+                      (["--model", str(model), "--passes", "0"], "--passes must be an integer >= 1")]:
+        proc = run_cli("bench-latency", *args, check=2)
+        assert msg in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
