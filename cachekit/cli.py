@@ -163,10 +163,14 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    """The README's first command: toy dataset -> caches for both synthetic teachers -> verify -> info."""
+    """The README's first command: the paper in miniature (train, cache, prune, recover, evaluate, table, plot)."""
     from .demo import run_demo
+    from .prune.run import parse_ratios
 
-    return run_demo(a.out, fresh=a.fresh)
+    return run_demo(a.out, fresh=a.fresh, family=a.family, seed=a.seed, episodes=a.episodes, teacher_steps=a.teacher_steps,
+                    ratios=tuple(parse_ratios(a.ratios)), criteria=tuple(c.strip() for c in a.criteria.split(",") if c.strip()),
+                    recovery_seeds=tuple(int(k) for k in a.recovery_seeds.split(",")), recovery_steps=a.recovery_steps,
+                    rollout_episodes=a.rollout_episodes, variants=a.variants, progress=not a.quiet)
 
 
 # -- closed loop: rollout, stats, bench-latency (cachekit.loop) ------------------------------------
@@ -419,9 +423,20 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", action="store_true", help="print the report as JSON")
     pr.set_defaults(func=cmd_prune)
 
-    m = sub.add_parser("demo", help="toy dataset -> tiny OFT and CogACT teachers -> build -> verify + recompute -> info")
-    m.add_argument("--out", default="demo-out", help="working directory (default ./demo-out)")
-    m.add_argument("--fresh", action="store_true", help="delete --out first and rebuild everything")
+    m = sub.add_parser("demo", help="the paper in miniature: toy teacher -> cache -> prune -> recover (SFT, SFT+KD) -> offline and closed-loop eval -> table + plot")
+    m.add_argument("--out", default="demo-out", help="working directory; everything goes under it (default ./demo-out)")
+    m.add_argument("--fresh", action="store_true", help="delete --out first and redo every stage (default: reuse finished stages)")
+    m.add_argument("--family", default="oft", help="teacher family: oft (default; toy-oft) or cogact (toy-cogact)")
+    m.add_argument("--seed", type=int, default=0, help="seed of datasets, training and episodes (default 0); same seed, same results")
+    m.add_argument("--episodes", type=int, default=64, help="training episodes of the toy dataset (default 64, ~870 rows)")
+    m.add_argument("--teacher-steps", type=int, default=1500, help="SFT steps training the toy teacher (default 1500)")
+    m.add_argument("--ratios", default="0.3,0.6,0.9", help="nominal pruning ratios (default 0.3,0.6,0.9: mild to collapse)")
+    m.add_argument("--criteria", default="action-taylor,magnitude", help="pruning criteria (default action-taylor,magnitude, the paper's comparison)")
+    m.add_argument("--recovery-seeds", default="0", help="recovery seeds, comma-separated (default 0; the paper tests each seed separately)")
+    m.add_argument("--recovery-steps", type=int, default=300, help="recovery steps per student and objective (default 300)")
+    m.add_argument("--rollout-episodes", type=int, default=20, help="closed-loop initial states per model (default 20)")
+    m.add_argument("--variants", type=int, default=2, help="target colours per initial state (default 2: clustered pairs)")
+    m.add_argument("--quiet", action="store_true", help="no progress bars")
     m.set_defaults(func=cmd_demo)
     _loop_parsers(sub)
     return p
