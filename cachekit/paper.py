@@ -327,6 +327,7 @@ def plot(results: dict[str, Any], path: Path) -> Path:
     ax.set_xlabel("effective backbone reduction (%)")
     ax.set_ylabel("closed-loop success (%)")
     ax.set_ylim(-3, 103)
+    ax.set_xlim(0, 100)
     ax.set_title(f"toy-{results['options']['family']}: success after pruning and recovery")
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)

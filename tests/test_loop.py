@@ -259,3 +259,45 @@ def test_bench_latency_cogact_and_errors(tmp_path, oft_model):
                       (["--model", str(model), "--passes", "0"], "--passes must be an integer >= 1")]:
         proc = run_cli("bench-latency", *args, check=2)
         assert msg in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+# -- the paper in miniature ------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path):
+    """./dev demo's whole pipeline, tiny: every stage runs, the cache checks pass, files and table agree, reruns reuse."""
+    from cachekit.paper import PaperOptions, run_paper
+
+    opts = dict(episodes=2, heldout_episodes=1, teacher_steps=2, batch_size=4, ratios=(0.5,), criteria=("magnitude",),
+                recovery_steps=1, rollout_episodes=2, variants=2, progress=False)
+    lines: list[str] = []
+    res = run_paper(PaperOptions(out=str(tmp_path / "demo"), **opts), log=lines.append)
+    out = tmp_path / "demo"
+    assert res["checks"]["verify"] and res["checks"]["recompute"]
+    assert res["expert_success"] == 1.0
+    (row,) = res["rows"]
+    assert (row["criterion"], row["nominal"]) == ("magnitude", 0.5)
+    pruning = json.loads((out / "students" / "magnitude-50" / "pruning.json").read_text())
+    assert row["effective"] == pruning["effective_reduction"] > 0
+    for name in ("expert", "teacher", "magnitude-50", "magnitude-50-sft-s0", "magnitude-50-sft+kd-s0"):
+        got = read_outcomes(out / "rollouts" / f"{name}.json")
+        assert len(got) == 4 and [o.key() for o in got] == [o.key() for o in read_outcomes(out / "rollouts" / "expert.csv")]
+    rate = lambda n: sum(o.success for o in read_outcomes(out / "rollouts" / f"{n}.json")) / 4  # noqa: E731
+    assert (row["none"], row["sft"], row["sft+kd"]) == (rate("magnitude-50"), rate("magnitude-50-sft-s0"), rate("magnitude-50-sft+kd-s0"))
+    md = (out / "results.md").read_text()
+    assert "| magnitude | 50% |" in md and md.startswith("Closed-loop success on 2 x 2")
+    assert (out / "success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert set(json.loads((out / "timings.json").read_text())) == set(res["timings_s"])
+    recovery = json.loads((out / "runs" / "magnitude-50-sft+kd-s0" / "final" / "recovery.json").read_text())
+    assert recovery["config"]["objective"] == "sft+kd" and recovery["cache"] == str(out / "caches" / "teacher.zarr")
+    from cachekit.toy import load_toy_dataset
+
+    table = load_toy_dataset(out / "dataset").hf_dataset.data  # q01/q99 pooled over every frame, not per-episode means
+    actions = np.asarray(table.column("action").combine_chunks().flatten(), np.float64).reshape(len(table), -1)
+    stats = json.loads((out / "dataset" / "meta" / "stats.json").read_text())["action"]
+    assert stats["q99"] == np.quantile(actions, 0.99, axis=0).tolist() and stats["q01"] == np.quantile(actions, 0.01, axis=0).tolist()
+    again = run_paper(PaperOptions(out=str(out), **opts), log=lambda s: None)  # finished stages are reused: same table
+    assert again["rows"] == json.loads(json.dumps(res["rows"], default=str))
+    bad = run_cli("demo", "--out", str(tmp_path / "x"), "--ratios", "1.5", check=2)
+    assert "--ratio" in bad.stderr
