@@ -9,7 +9,9 @@ whatever device torch sees (on a CPU it rehearses the same steps, with 2 gloo ra
    with every local GPU (2 gloo ranks on a CPU);
 3. ``cachekit diff`` of every build against the first: exit 0 means identical content, bit for bit;
 4. ``cachekit verify --recompute all`` of the first build: the teacher rerun from the cached inputs;
-5. the wall time of each build (rows/s), with ``torch.cuda`` device names.
+5. the wall time of each build (rows/s), with ``torch.cuda`` device names;
+6. deployment latency of 7B-shaped OFT and CogACT policies, dense and pruned at the paper's ratios
+   (``tools/gpu_latency.py``; toy sizes on a CPU), under ``latency`` in the summary.
 
 It prints one JSON summary (also written to ``OUT/summary.json``) and exits 0 when every comparison
 is identical and every check passed, 1 otherwise.
@@ -96,6 +98,9 @@ def main() -> int:
         result["recompute_bitwise"] = rc == 0
         ok &= rc == 0
         summary["teachers"][name] = result
+    rc, _ = run([sys.executable, str(Path(__file__).with_name("gpu_latency.py")), "--out", str(out / "latency")], log)
+    summary["latency"] = json.loads((out / "latency" / "summary.json").read_text()) if rc == 0 else {"exit": rc}
+    ok &= rc == 0
     summary["ok"] = bool(ok)
     text = json.dumps(summary, indent=2)
     (out / "summary.json").write_text(text + "\n")

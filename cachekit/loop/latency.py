@@ -110,11 +110,12 @@ def _inputs(teacher: Any, batch: int) -> dict[str, Any]:
     return query_batch(teacher, rows)
 
 
-def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 100, repeats: int = 5, warmup: int = 10,
+def measure(model: Any, *, batch: int = 1, device: str = "cpu", passes: int = 100, repeats: int = 5, warmup: int = 10,
             threads: int | None = None) -> ModelLatency:
-    """Latency, peak memory and backbone parameters of one model directory (see the module docstring).
+    """Latency, peak memory and backbone parameters of one model (see the module docstring).
 
-    ``threads``: torch's intra-op CPU threads for the measurement (None: torch's default).
+    ``model``: a checkpoint directory, or a teacher adapter whose model is already on ``device``
+    (e.g. 7B-shaped random weights, see ``tools/gpu_latency.py``). ``threads``: torch's intra-op CPU threads for the measurement (None: torch's default).
     """
     import torch
 
@@ -132,7 +133,9 @@ def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 10
         if int(threads) != threads or threads < 1:
             raise ConfigError(f"--threads must be a positive integer, got {threads!r}")
         torch.set_num_threads(int(threads))
-    teacher = load_checkpoint(model, device=device)  # imports transformers/timm and checks shapes: not the model's memory
+    from ..teachers import PrismaticTeacher
+
+    teacher = model if isinstance(model, PrismaticTeacher) else load_checkpoint(model, device=device)  # imports, shape checks
     inputs = _inputs(teacher, int(batch))
     rss0 = _release_and_reset_peak() if not cuda else 0
     net = teacher.model  # weights load here, outside the timing
@@ -149,7 +152,7 @@ def measure(model: str, *, batch: int = 1, device: str = "cpu", passes: int = 10
             teacher.forward(inputs)  # returns host tensors: the device is synchronized each query
         means.append((time.perf_counter() - t0) / int(passes) * 1e3)
     peak = torch.cuda.max_memory_allocated() if cuda else max(_status_bytes("VmHWM") - rss0, 0)
-    out = ModelLatency(model=str(model), family=teacher.family, device=device, batch=int(batch), latency_ms=min(means),
+    out = ModelLatency(model=str(getattr(model, "name", model)), family=teacher.family, device=device, batch=int(batch), latency_ms=min(means),
                        median_ms=float(np.median(means)), max_ms=max(means), peak_memory_mb=peak / 2**20, backbone_params=int(params))
     del teacher, net, inputs
     gc.collect()
