@@ -210,6 +210,26 @@ def test_model_actions_follow_the_chunk(oft_model):
     assert not policy._queue
 
 
+def test_cogact_rollout_is_deterministic(toy_root, tmp_path):
+    """CogACT's DDIM noise is seeded from the prepared row: the same episodes give the same outcomes and chunks."""
+    from cachekit.loop.policy import load_policy
+    from cachekit.toy import ToyEnv
+
+    run_cli("init-teacher", "tiny-cogact", str(tmp_path / "model"))
+    run_cli("build", "--dataset", str(toy_root), "--teacher", str(tmp_path / "model"), "--out", str(tmp_path / "c.zarr"), "--quiet",
+            "--num-workers", "0", "--shard-rows", "64")
+    args = ["rollout", "--model", str(tmp_path / "model"), "--stats", str(tmp_path / "c.zarr"), "--episodes", "1", "--variants", "2",
+            "--max-steps", "20", "--quiet", "--json"]
+    r1 = json.loads(run_cli(*args, "--out", str(tmp_path / "r1")).stdout)["outcomes"]
+    r2 = json.loads(run_cli(*args, "--out", str(tmp_path / "r2")).stdout)["outcomes"]
+    assert [{k: v for k, v in o.items() if k != "wall_s"} for o in r1] == [{k: v for k, v in o.items() if k != "wall_s"} for o in r2]
+    policy = load_policy(str(tmp_path / "model"), stats=str(tmp_path / "c.zarr"))
+    env = ToyEnv()
+    obs = env.reset(3, 2)
+    a, b = (policy.chunk(obs, env.task, env.task_index, 0) for _ in range(2))
+    assert a.shape == (16, 7) and np.array_equal(a, b) and policy.execute == 16
+
+
 def test_rollout_errors(oft_model, tmp_path):
     model, cache = oft_model
     out = str(tmp_path / "x")
