@@ -19,6 +19,8 @@ whatever device torch sees (on a CPU it rehearses the same steps, with 2 gloo ra
 7. with ``--prune CONFIG`` (e.g. ``oft-7b``): ``tools/bench/prune.py`` on that config with seeded random
    weights -- time and peak GPU memory of the action-taylor importance pass against one
    forward+backward of the same ``--prune-calib`` rows (rehearse on a CPU with ``--prune toy-oft``).
+8. deployment latency of 7B-shaped OFT and CogACT policies, dense and pruned at the paper's ratios
+   (``tools/gpu_latency.py``; toy sizes on a CPU), under ``latency`` in the summary.
 
 It prints one JSON summary (also written to ``OUT/summary.json``) and exits 0 when every comparison
 is identical and every check passed, 1 otherwise.
@@ -233,6 +235,9 @@ def main() -> int:
         ok &= step_ok
     if a.prune:
         ok &= prune_timing(a, out, summary, log)
+    rc, _ = run([sys.executable, str(Path(__file__).with_name("gpu_latency.py")), "--out", str(out / "latency")], log)
+    summary["latency"] = json.loads((out / "latency" / "summary.json").read_text()) if rc == 0 else {"exit": rc}
+    ok &= rc == 0
     summary["ok"] = bool(ok)
     text = json.dumps(summary, indent=2)
     (out / "summary.json").write_text(text + "\n")
