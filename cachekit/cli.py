@@ -504,14 +504,15 @@ def _parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("prune", help="width-prune a teacher's backbone (or drop blocks) into a student, scored on its cache")
     pr.add_argument("--teacher", required=True, help="teacher checkpoint directory (or preset) to prune; the student is of its family")
     pr.add_argument("--cache", help="cache built by --teacher: calibration rows for the Taylor criteria and --method depth")
-    pr.add_argument("--ratio", help="nominal fraction of heads and channels removed per block (first and last kept), e.g. 0.5 or 50%%; "
+    pr.add_argument("--ratio", help="nominal fraction of heads and channels removed per block (first and last kept), e.g. 0.5, 50%% or 50 (a bare number >= 1 is a percentage); "
                                     "a comma-separated list makes a --dry-run table")
     pr.add_argument("--criterion", default="action-taylor",
                     help="action-taylor (default: |w*grad| of the family's action loss, the path the student is judged on), "
                          "ce-taylor (LM cross-entropy on OpenVLA action tokens, OFT only), magnitude, random")
     pr.add_argument("--method", default="width", help="width (default: heads and channels) or depth (whole blocks by linear CKA)")
     pr.add_argument("--target-reduction", type=float, help="with --method depth: the effective backbone reduction wanted (nearest reachable)")
-    pr.add_argument("--calib", type=int, default=512, help="calibration rows drawn from the cache (default 512, a common one-shot size)")
+    pr.add_argument("--calib", type=int, help="calibration rows drawn from the cache (default 512, a common one-shot size, "
+                                              "or every row of a smaller cache; more than the cache holds is an error)")
     pr.add_argument("--seed", type=int, default=0, help="seed of the calibration subset, CogACT's diffusion draws and --criterion random")
     pr.add_argument("--batch-size", type=int, default=8, help="calibration rows per backward pass (default 8, the build's batch)")
     pr.add_argument("--draws", type=int, default=4, help="CogACT: (timestep, noise) draws per row averaged in the loss (default 4)")

@@ -57,7 +57,7 @@ class PaperOptions:
     episodes: int = 48  #: training episodes of the toy dataset
     heldout_episodes: int = 8  #: held-out episodes (offline evaluation)
     teacher_steps: int = 2000  #: SFT steps that train the toy teacher from its random init
-    teacher_lr: float = 5e-4
+    teacher_lr: float = 1e-3
     batch_size: int = 8
     ratios: tuple[float, ...] = (0.3, 0.6, 0.9)
     criteria: tuple[str, ...] = ("action-taylor", "magnitude")

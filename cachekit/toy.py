@@ -110,8 +110,12 @@ class ToyEnv:
       (grey while the gripper is open, white once closed).
     * ``"wrist_image"``: uint8 ``(S, S, 3)``, the same scene 3x zoomed and centred on the end effector
       (outside the arena is black).
-    * ``"state"``: float32 ``(8,)`` = ``[x, y, vx, vy, gripper, 0, 0, 0]``, where ``(vx, vy)`` is the
-      displacement of the last step (world units per step) and ``gripper`` is -1 (open) or +1 (closed).
+    * ``"state"``: float32 ``(8,)`` = ``[x, y, ox, oy, gripper, 0, 0, 0]``, where ``(ox, oy)`` is the
+      offset from the end effector to the named target (world units) and ``gripper`` is -1 (open) or
+      +1 (closed). The offset stands in for perception: the demo's teachers are too small to learn
+      to find the named disc in the frames within minutes on two CPU cores, and the velocity this
+      entry held before let them copy the last step instead (low offline error, no closed-loop
+      success: docs/performance.md, "The paper in miniature"). The frames still show everything.
 
     An action is float32 ``(7,)`` = ``[dx, dy, 0, 0, 0, 0, gripper]``; ``dx, dy`` are clipped to
     ``[-0.1, 0.1]``, the position to the arena, and the gripper closes when ``action[6] > 0``.
@@ -248,7 +252,7 @@ class ToyEnv:
         wy = self.position[1] + self._gy / WRIST_ZOOM
         wrist = self._render_scene(wx, wy)
         self._draw_end_effector(wrist, wx, wy)
-        state = np.array([*self.position, *self.velocity, self.gripper, 0.0, 0.0, 0.0], dtype=np.float32)
+        state = np.array([*self.position, *(self.target - self.position), self.gripper, 0.0, 0.0, 0.0], dtype=np.float32)
         return {"image": image, "wrist_image": wrist, "state": state}
 
     def _render_scene(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -375,7 +379,7 @@ def toy_features(image_size: int = 64) -> dict[str, dict]:
         Feature name -> ``{"dtype", "shape", "names"}`` as ``LeRobotDataset.create`` expects.
     """
     image = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
-    state_names = ["x", "y", "vx", "vy", "gripper", "pad_0", "pad_1", "pad_2"]
+    state_names = ["x", "y", "ox", "oy", "gripper", "pad_0", "pad_1", "pad_2"]
     action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     return {
         IMAGE_KEY: dict(image),

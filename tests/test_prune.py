@@ -233,6 +233,10 @@ def test_width_prune_cli_student_reloads_and_builds_a_cache(made, toy_root):
     assert b.manifest.provenance.teacher.weights_digest != a.manifest.provenance.teacher.weights_digest
     text = run_cli("prune", "--teacher", str(d), "--ratio", "0.25", "--criterion", "magnitude", "--out", str(made["root"] / "m")).stdout
     assert "calibration: none" in text and "effective reduction" in text
+    # without --calib, a cache smaller than the default 512 rows gives all its rows
+    small = json.loads(run_cli("prune", "--teacher", str(d), "--cache", cache, "--ratio", "30", "--out", str(made["root"] / "all-rows"),
+                               "--json", "--quiet").stdout)
+    assert small["calibration"]["rows"] == len(CacheDataset(cache)) < 512 and small["nominal_ratio"] == 0.3
 
 
 @pytest.mark.slow
@@ -256,6 +260,8 @@ def test_depth_prune_cogact_reloads_and_equals_identity_blocks(made):
 def test_dry_run_table_from_a_directory_or_preset(made):
     rep = json.loads(run_cli("prune", "--teacher", "cogact-7b", "--ratio", "30%,50%,0.9", "--dry-run", "--json").stdout)
     assert [p["nominal_ratio"] for p in rep["plans"]] == [0.3, 0.5, 0.9] and rep["vocab_size"] == 32064
+    paper = json.loads(run_cli("prune", "--teacher", "cogact-7b", "--ratio", "30,50,70,80,90,95,97,98,99", "--dry-run", "--json").stdout)
+    assert [p["nominal_ratio"] for p in paper["plans"]] == [0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99]
     assert rep["plans"][1]["params"]["backbone_after"] == backbone_params(LLAMA2_7B.model_copy(update={"vocab_size": 32064}),
                                                                           plan_width(LLAMA2_7B, 0.5))
     text = run_cli("prune", "--teacher", str(made["toy-oft"][0]), "--ratio", "0.5", "--dry-run").stdout
@@ -263,8 +269,8 @@ def test_dry_run_table_from_a_directory_or_preset(made):
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--ratio", "1.5"], "--ratio 1.5 (write 50% or 0.5) must lie strictly between 0 and 1"),
-    (["--ratio", "50"], "must lie strictly between 0 and 1"),
+    (["--ratio", "100"], "--ratio 100 (read as 100%) must lie strictly between 0 and 1"),
+    (["--ratio", "-0.5"], "--ratio -0.5 must lie strictly between 0 and 1"),
     (["--ratio", "0"], "must lie strictly between 0 and 1"),
     (["--ratio", "half"], "--ratio expects fractions"),
     (["--ratio", "0.5", "--criterion", "fisher"], "unknown --criterion 'fisher'"),

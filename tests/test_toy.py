@@ -324,7 +324,8 @@ def test_step_semantics():
     moved = env.position - start
     expected = np.clip(start + [0.1, -0.1], -1, 1) - start
     np.testing.assert_allclose(moved, expected)
-    np.testing.assert_allclose(obs["state"][2:4], expected.astype(np.float32), rtol=1e-6)
+    np.testing.assert_allclose(obs["state"][:2], env.position.astype(np.float32))
+    np.testing.assert_allclose(obs["state"][2:4], (env.target - env.position).astype(np.float32), rtol=1e-6)
     assert obs["state"][4] == 1.0 and tuple(obs["image"][world_to_pixel(*env.position, SIZE)]) == (
         255,
         255,

@@ -35,7 +35,7 @@ class PruneOptions:
     criterion: str = "action-taylor"
     method: str = "width"
     target_reduction: float | None = None
-    calib: int = 512
+    calib: int | None = None  #: calibration rows; None: 512 or every row of a smaller cache
     seed: int = 0
     batch_size: int = 8
     draws: int = 4
@@ -45,16 +45,23 @@ class PruneOptions:
     progress: bool = True
 
 
+#: Calibration rows when --calib is not given (a common one-shot size), or every row of a smaller cache.
+DEFAULT_CALIB = 512
+
+
 def parse_ratios(text: str) -> list[float]:
-    """``"0.5"``, ``"0.3,0.5"`` or percentages ``"50%"``, ``"30%,50%"`` -> fractions (each checked to lie in (0, 1))."""
+    """Nominal ratios, comma-separated: fractions (``"0.5"``), percentages (``"50%"``) or whole
+    percentages as the paper writes them (``"30,50,70"``: a bare number of 1 or more is read as a
+    percentage) -> fractions, each checked to lie in (0, 1)."""
     out = []
     for part in text.split(","):
         p = part.strip()
         try:
-            v = float(p[:-1]) / 100 if p.endswith("%") else float(p)
+            v = float(p[:-1]) if p.endswith("%") else float(p)
         except ValueError:
-            raise ConfigError(f"--ratio expects fractions like 0.5 or percentages like 50% (comma-separated), got {text!r}") from None
-        out.append(check_ratio(v, f"--ratio {p}" + ("" if p.endswith("%") else " (write 50% or 0.5)")))
+            raise ConfigError(f"--ratio expects fractions like 0.5 or percentages like 50 or 50% (comma-separated), got {text!r}") from None
+        percent = p.endswith("%") or v >= 1
+        out.append(check_ratio(v / 100 if percent else v, f"--ratio {p}" + (f" (read as {v:g}%)" if percent else "")))
     return out
 
 
@@ -88,10 +95,11 @@ def _calibration(teacher: Any, opts: PruneOptions, arrays: list[str]) -> tuple[A
     if theirs.weights_digest != teacher.weights_digest() and not opts.force:
         raise TeacherError(f"cache {reader.location} was built by another teacher ({theirs.name}, weights {theirs.weights_digest[:16]}) "
                            f"than --teacher {opts.teacher} (weights {teacher.weights_digest()[:16]}); pass --force to prune anyway")
-    if opts.calib <= 0 or opts.calib > reader.rows:
-        raise ConfigError(f"--calib {opts.calib} must lie in 1..{reader.rows} (the rows of cache {reader.location})")
-    data = CacheDataset(opts.cache, arrays=arrays).subset(opts.calib, opts.seed)
-    cal = Calibration(cache=reader.location, cache_fingerprint=reader.fingerprint or "", rows=opts.calib, seed=opts.seed,
+    rows = min(DEFAULT_CALIB, reader.rows) if opts.calib is None else opts.calib
+    if rows <= 0 or rows > reader.rows:
+        raise ConfigError(f"--calib {rows} must lie in 1..{reader.rows} (the rows of cache {reader.location})")
+    data = CacheDataset(opts.cache, arrays=arrays).subset(rows, opts.seed)
+    cal = Calibration(cache=reader.location, cache_fingerprint=reader.fingerprint or "", rows=rows, seed=opts.seed,
                       batch_size=opts.batch_size, draws=opts.draws if teacher.family == "cogact" and opts.method == "width" else 1)
     return data, cal
 
