@@ -4,23 +4,24 @@ Exit codes (``cachekit.errors.EXIT_*``): 0 success; 1 a check ran and found a di
 diff: contents differ or a side is damaged); 2 unusable input or usage (a clear one-line error;
 ``--debug`` shows the traceback); 70 an internal error (an uncaught exception: one line and a hint
 to rerun with ``--debug``); 74 an I/O failure (disk full, permission denied, network), naming the
-path; 130 interrupted; 141 the output pipe was closed by its reader (quiet).
+path; 130 interrupted; 141 the output pipe was closed by its reader (quiet). The model-side
+subcommands (prune, recover, eval, demo, rollout, stats, bench-latency) live in :mod:`cachekit.cli_models`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Sequence
 from typing import Any
 
+from .cli_models import add_model_commands as _add_model_commands
+from .cli_models import emit as _emit
+
 __all__ = ["main"]
 
 
-def _emit(obj: Any, as_json: bool, text: str) -> None:
-    print(json.dumps(obj, indent=2, default=str) if as_json else text)
 
 
 def cmd_toy_dataset(a: argparse.Namespace) -> int:
@@ -28,7 +29,8 @@ def cmd_toy_dataset(a: argparse.Namespace) -> int:
     from .toy import make_toy_dataset
 
     root = make_toy_dataset(a.out, episodes=a.episodes, seed=a.seed, image_size=a.image_size)
-    print(f"wrote toy LeRobot dataset ({a.episodes} episodes, seed {a.seed}) to {root}")
+    _emit({"root": str(root), "episodes": a.episodes, "seed": a.seed, "image_size": a.image_size}, a.json,
+          f"wrote toy LeRobot dataset ({a.episodes} episodes, seed {a.seed}) to {root}")
     return 0
 
 
@@ -40,8 +42,8 @@ def cmd_init_teacher(a: argparse.Namespace) -> int:
     teacher = load_teacher(a.preset)
     if not isinstance(teacher, PrismaticTeacher):
         raise TeacherError(f"{a.preset} is not a transformer preset (tiny-oft, tiny-cogact); synthetic teachers need no checkpoint")
-    path = save_teacher(teacher, a.out)
-    print(f"saved {a.preset} to {path} (weights {teacher.provenance().weights_digest})")
+    path, digest = save_teacher(teacher, a.out), teacher.provenance().weights_digest
+    _emit({"preset": a.preset, "path": str(path), "weights_digest": digest}, a.json, f"saved {a.preset} to {path} (weights {digest})")
     return 0
 
 
@@ -106,9 +108,15 @@ def cmd_verify(a: argparse.Namespace) -> int:
     """Check integrity: every row digest and fingerprint."""
     from .verify import verify
 
-    if a.recompute is not None:
+    if a.recompute:
         return _recompute(a)
-    rep = verify(a.cache, workers=a.workers)
+    given = [flag for flag, dest in _RECOMPUTE_ONLY if getattr(a, dest) is not None and getattr(a, dest) is not False]
+    if given:
+        from .errors import ConfigError
+
+        raise ConfigError(f"{', '.join(given)} only apply with --recompute (rerunning the teacher); "
+                          "without it verify checks stored digests and needs no teacher")
+    rep = verify(a.cache, workers=a.threads)
     lines = [f"{p.array} shard {p.shard}: {p.kind}: {p.detail}" + (f" (rows {p.rows})" if p.rows else "") for p in rep.problems]
     if rep.strays:  # a warning: no reader or server returns them, but they take space and confuse copies
         lines.append(f"warning: {len(rep.strays)} stray object(s) that are no part of the cache: {', '.join(rep.strays[:5])}"
@@ -128,14 +136,14 @@ def _recompute(a: argparse.Namespace) -> int:
 
     if not a.teacher:
         raise ConfigError("--recompute needs --teacher (the checkpoint directory or name the cache was built with)")
-    if a.recompute == "all":
+    if a.shards in (None, "all"):
         count = None
     else:
         try:
-            count = int(a.recompute)
+            count = int(a.shards)
         except ValueError:
-            raise ConfigError(f"--recompute takes a number of shards or 'all', got {a.recompute!r}") from None
-    rep = recompute(a.cache, a.teacher, shards=count, seed=a.seed, tolerance_ulps=a.tolerance, force=a.force,
+            raise ConfigError(f"--shards takes a number of shards or 'all', got {a.shards!r}") from None
+    rep = recompute(a.cache, a.teacher, shards=count, seed=a.seed or 0, tolerance_ulps=a.tolerance or 0, force=a.force,
                     teacher_options=_teacher_options(a))
     lines = [f"{r.array}: {r.differing} of {r.elements} elements differ ({r.fraction_differing:.2%}), "
              f"max {r.max_ulps} ulps, max |diff| {r.max_abs_diff:g}" for r in rep.arrays]
@@ -147,11 +155,17 @@ def _recompute(a: argparse.Namespace) -> int:
     return 0 if rep.ok else 1
 
 
+# verify's flags that mean something only when the teacher is rerun: (flag, argparse dest)
+_RECOMPUTE_ONLY = (("--shards", "shards"), ("--teacher", "teacher"), ("--tolerance", "tolerance"), ("--seed", "seed"),
+                   ("--force", "force"), ("--unnorm-key", "unnorm_key"), ("--tokenizer", "tokenizer"), ("--no-ema", "no_ema"),
+                   ("--rotate-180", "rotate_180"), ("--jpeg-quality", "jpeg_quality"))
+
+
 def cmd_diff(a: argparse.Namespace) -> int:
     """Compare two caches by verified content."""
     from .verify import diff
 
-    rep = diff(a.a, a.b, workers=a.workers)
+    rep = diff(a.a, a.b, workers=a.threads)
     lines = []
     for which, loc, problems in (("first", rep.a, rep.damaged_a), ("second", rep.b, rep.damaged_b)):
         for p in problems:
@@ -232,7 +246,7 @@ def cmd_import_teacher(a: argparse.Namespace) -> int:
     from .teachers.inspect import import_teacher
 
     path, digest = import_teacher(a.src, a.out, **_teacher_options(a))
-    print(f"imported {a.src} into {path} (weights {digest})")
+    _emit({"src": a.src, "path": str(path), "weights_digest": digest}, a.json, f"imported {a.src} into {path} (weights {digest})")
     return 0
 
 
@@ -246,150 +260,33 @@ def _add_checkpoint_commands(sub: Any) -> None:
     im.add_argument("src", help="checkpoint directory (upstream or cachekit layout)")
     im.add_argument("out", help="directory to create (config.json, model.safetensors, tokenizer, dataset_statistics.json)")
     _teacher_flags(im)
+    im.add_argument("--json", action="store_true", help="print the result as JSON")
     im.set_defaults(func=cmd_import_teacher)
 
 
-def cmd_demo(a: argparse.Namespace) -> int:
-    """The README's first command: the paper in miniature (train, cache, prune, recover, evaluate, table, plot)."""
-    from .demo import run_demo
-    from .prune.run import parse_ratios
-
-    return run_demo(a.out, fresh=a.fresh, family=a.family, seed=a.seed, episodes=a.episodes, teacher_steps=a.teacher_steps,
-                    ratios=tuple(parse_ratios(a.ratios)), criteria=tuple(c.strip() for c in a.criteria.split(",") if c.strip()),
-                    recovery_seeds=tuple(int(k) for k in a.recovery_seeds.split(",")), recovery_steps=a.recovery_steps,
-                    rollout_episodes=a.rollout_episodes, variants=a.variants, progress=not a.quiet)
-
-
-# -- closed loop: rollout, stats, bench-latency (cachekit.loop) ------------------------------------
-
-
-def cmd_rollout(a: argparse.Namespace) -> int:
-    """Closed-loop episodes of one model from a seeded list of initial states; outcomes as CSV and JSON."""
-    from .loop.policy import load_policy
-    from .loop.rollout import rollout, write_outcomes
-
-    policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device)
-    rep = rollout(policy, env=a.env, episodes=a.episodes, variants=a.variants, seed=a.seed, max_steps=a.max_steps,
-                  progress=not a.quiet)
-    js, cs = write_outcomes(rep, a.out)
-    _emit(rep.to_json(), a.json, f"{rep.model} on {rep.env}: {sum(o.success for o in rep.outcomes)}/{len(rep.outcomes)} "
-          f"successful ({100 * rep.success_rate:.1f}%) in {rep.wall_s:.1f} s; outcomes in {js} and {cs}")
-    return 0
-
-
-def cmd_stats(a: argparse.Namespace) -> int:
-    """Paired comparison of two outcome files: McNemar's exact test, optionally the clustered t-test."""
-    from .loop.stats import compare_files, format_stats
-
-    s = compare_files(a.a, a.b, clustered=a.clustered)
-    _emit(s.to_json(), a.json, format_stats(s))
-    return 0
-
-
-def cmd_bench_latency(a: argparse.Namespace) -> int:
-    """Latency and memory of one full policy query, and the teacher-to-student ratios."""
-    from .loop.latency import bench_latency, format_latency
-
-    rep = bench_latency(a.model, teacher=a.teacher, batch=a.batch, device=a.device, passes=a.passes, repeats=a.repeats,
-                        warmup=a.warmup, threads=a.threads)
-    _emit(rep.to_json(), a.json, format_latency(rep))
-    return 0
-
-
-def _loop_parsers(sub: Any) -> None:
-    r = sub.add_parser("rollout", help="closed-loop episodes of a model (or the scripted expert) from seeded initial states")
-    r.add_argument("--model", required=True, help="model directory (teacher, pruned or recovered student) or 'expert' (the toy world's scripted expert)")
-    r.add_argument("--env", default="toy", help="world: toy (default, embedded), or a LIBERO suite (libero_10, libero_spatial, ...; needs hf-libero and its assets)")
-    r.add_argument("--episodes", type=int, default=50, help="initial states (default 50); N x K episodes in all")
-    r.add_argument("--variants", type=int, default=1, help="variants per initial state, K (toy: target colours, at most 4; default 1); clusters for stats --clustered")
-    r.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0); the same seed pairs the episodes of two models")
-    r.add_argument("--stats", help="cache (or LeRobot dataset) whose action/proprio normalization the model was trained with "
-                                   "(default: the model directory's dataset_statistics.json)")
-    r.add_argument("--execute", type=int, help="steps of each chunk executed open loop before the next query (default: the whole chunk, as OFT deploys)")
-    r.add_argument("--max-steps", type=int, help="episode cap (default: the world's; 60 for toy, the toy dataset's cap)")
-    r.add_argument("--device", help="torch device of the model (default: the current GPU, else the CPU)")
-    r.add_argument("--out", required=True, help="outcomes: writes OUT.json and OUT.csv (a .json/.csv suffix is replaced)")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
-    r.add_argument("--json", action="store_true", help="print the outcomes as JSON")
-    r.set_defaults(func=cmd_rollout)
-
-    st = sub.add_parser("stats", help="paired comparison of two rollouts: McNemar's exact test (and --clustered t-test)")
-    st.add_argument("a", help="outcomes of A (the reference, e.g. the teacher): .json or .csv from cachekit rollout")
-    st.add_argument("b", help="outcomes of B, rolled out with the same --episodes/--variants/--seed")
-    st.add_argument("--clustered", action="store_true", help="also a one-sample t-test on per-initial-state mean differences (needs --variants > 1 to mean more than McNemar)")
-    st.add_argument("--json", action="store_true", help="print JSON")
-    st.set_defaults(func=cmd_stats)
-
-    bl = sub.add_parser("bench-latency", help="latency and peak memory of one policy query (inputs -> action chunk), student vs teacher")
-    bl.add_argument("--model", required=True, help="model directory to measure")
-    bl.add_argument("--teacher", help="teacher directory measured the same way, for the speed ratio and retained parameters")
-    bl.add_argument("--batch", type=int, default=1, help="rows per query (default 1: a robot's single observation, as the paper reports)")
-    bl.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    bl.add_argument("--passes", type=int, default=100, help="queries per timed batch (default 100, the paper's)")
-    bl.add_argument("--repeats", type=int, default=5, help="timed batches; the minimum mean is reported (default 5)")
-    bl.add_argument("--warmup", type=int, default=10, help="untimed queries first (default 10: allocator and kernels warm)")
-    bl.add_argument("--threads", type=int, help="torch intra-op CPU threads (default: torch's; on a shared machine 1 is far steadier)")
-    bl.add_argument("--json", action="store_true", help="print JSON")
-    bl.set_defaults(func=cmd_bench_latency)
-
-
-def cmd_recover(a: argparse.Namespace) -> int:
-    """Train a student from a cache alone (SFT or SFT+KD)."""
-    from .recover.config import RecoverConfig
-
-    cfg = RecoverConfig(cache=a.cache, student=a.student, objective=a.objective, out=a.out, steps=a.steps, lam=a.lam,
-                        ramp_steps=a.ramp_steps, batch_size=a.batch_size, lr=a.lr, lr_decay_step=a.lr_decay_step,
-                        lora_rank=a.lora_rank, lora_alpha=a.lora_alpha, full_finetune=a.full_finetune, head=a.head, seed=a.seed,
-                        num_workers=a.num_workers, cpu_threads=a.cpu_threads, save_every=a.save_every, merge=a.merge,
-                        progress=not a.quiet, resume=a.resume)
-    cfg.check()  # before torch loads: bad values fail in a blink
-    from .recover import recover
-
-    res = recover(cfg, log=lambda s: print(s, file=sys.stderr))
-    if int(os.environ.get("RANK", "0")) == 0:
-        last = res["last"]
-        _emit(res, a.json, f"run {res['run']}: {res['steps']} steps, final student {res['final']}"
-              + (f" (last loss {last['loss']:.5f})" if last else ""))
-    return 0
-
-
-def cmd_eval(a: argparse.Namespace) -> int:
-    """Offline metrics of a model on a held-out cache."""
-    from .recover.evaluate import evaluate, format_eval
-
-    rep = evaluate(a.cache, a.model, batch_size=a.batch_size, seed=a.seed)
-    _emit(rep, a.json, format_eval(rep))
-    return 0
-
-
-def cmd_prune(a: argparse.Namespace) -> int:
-    """Width-prune (or depth-prune) a teacher into a student directory, scored on calibration rows of its cache."""
-    from .prune.run import PruneOptions, format_report, parse_ratios, prune
-
-    opts = PruneOptions(teacher=a.teacher, out=a.out, cache=a.cache, ratios=parse_ratios(a.ratio) if a.ratio else [],
-                        criterion=a.criterion, method=a.method, target_reduction=a.target_reduction, calib=a.calib, seed=a.seed,
-                        batch_size=a.batch_size, draws=a.draws, dry_run=a.dry_run, force=a.force, device=a.device,
-                        progress=not a.quiet)
-    rep = prune(opts, log=lambda s: print(s, file=sys.stderr))
-    _emit(rep, a.json, format_report(rep))
-    return 0
-
-
 def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="cachekit", description="Teacher caches for offline VLA recovery: build, verify, read, serve.")
-    p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p.add_argument("--version", action="version", version=f"cachekit {__version__}")
+    p.add_argument("--debug", action="store_true", help="show full tracebacks instead of one-line errors (before or after COMMAND)")
+    # every subcommand accepts --debug too; SUPPRESS keeps a subcommand from resetting one given before it
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks instead of one-line errors")
+    sub = _Subcommands(p.add_subparsers(dest="command", required=True, metavar="COMMAND"), common)
 
     t = sub.add_parser("toy-dataset", help="write the embedded toy LeRobot v3 dataset")
     t.add_argument("out", help="output directory (must not exist)")
     t.add_argument("--episodes", type=int, default=8, help="episodes to record (default 8: builds in seconds)")
     t.add_argument("--seed", type=int, default=0, help="seed of scene layouts and expert noise (default 0)")
     t.add_argument("--image-size", type=int, default=64, help="camera resolution in pixels (default 64, square)")
+    t.add_argument("--json", action="store_true", help="print the result as JSON")
     t.set_defaults(func=cmd_toy_dataset)
 
     it = sub.add_parser("init-teacher", help="save a seeded transformer preset (tiny-oft, tiny-cogact) as a checkpoint directory")
     it.add_argument("preset", help="tiny-oft or tiny-cogact")
     it.add_argument("out", help="checkpoint directory to create (config.json, model.safetensors, tokenizer)")
+    it.add_argument("--json", action="store_true", help="print the result as JSON")
     it.set_defaults(func=cmd_init_teacher)
 
     b = sub.add_parser("build", help="one teacher pass over a LeRobot dataset into a cache")
@@ -403,8 +300,10 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of large arrays, the unit of random reads (default 16)")
     b.add_argument("--map", action="append", default=[], metavar="ROLE=KEY", help="dataset key for a role (primary, wrist, state, action); repeatable")
     b.add_argument("--episodes", help="episodes to use, e.g. '0-9,12' (default all)")
-    b.add_argument("--num-workers", type=int, default=2, help="DataLoader decode workers (default 2, this machine's cores)")
-    b.add_argument("--video-backend", help="lerobot video backend (torchcodec or pyav; default: lerobot's choice)")
+    b.add_argument("--num-workers", type=int, default=2, help="DataLoader worker processes decoding frames beside the teacher "
+                   "(default 2; 0 decodes in the build process); not part of the cache's identity")
+    b.add_argument("--video-backend", help="lerobot video decoder: torchcodec or pyav (default: torchcodec when a system "
+                   "FFmpeg is found, else pyav, which bundles its own)")
     _teacher_flags(b)
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -420,7 +319,7 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of large arrays (default 16)")
     pl.add_argument("--batch-size", type=int, default=8, help="teacher batch size for the measured run (default 8)")
     pl.add_argument("--sample-rows", type=int, default=32, help="rows decoded and run for the measurements (default 32)")
-    pl.add_argument("--num-workers", type=int, default=2, help="decode workers the estimate assumes (default 2)")
+    pl.add_argument("--num-workers", type=int, default=2, help="decode worker processes the estimate assumes, as build's (default 2)")
     _teacher_flags(pl)
     pl.add_argument("--json", action="store_true", help="print JSON")
     pl.set_defaults(func=cmd_plan)
@@ -432,14 +331,16 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", help="recompute every fingerprint and check storage integrity (exit 1 on any difference)")
     v.add_argument("cache", help="cache path or fsspec URL")
-    v.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel shard checks (default: CPU count)")
+    v.add_argument("--threads", "--workers", dest="threads", type=int, default=os.cpu_count() or 2, metavar="N",
+                   help="threads checking shards in parallel (default: CPU count; --workers is the old spelling)")
     v.add_argument("--json", action="store_true", help="print JSON")
-    v.add_argument("--recompute", nargs="?", const="all", metavar="N|all",
-                   help="rerun --teacher on N sampled shards (or all) from the cached inputs and compare its outputs")
+    v.add_argument("--recompute", action="store_true",
+                   help="also rerun --teacher on sampled shards (--shards) from the cached inputs and compare its outputs")
+    v.add_argument("--shards", metavar="N|all", help="with --recompute: how many shards, sampled by --seed (default all)")
     v.add_argument("--teacher", help="with --recompute: the teacher (name or checkpoint directory) the cache was built with")
-    v.add_argument("--tolerance", type=int, default=0, metavar="ULPS",
+    v.add_argument("--tolerance", type=int, metavar="ULPS",
                    help="with --recompute: accept differences up to this many ulps (default 0: bitwise)")
-    v.add_argument("--seed", type=int, default=0, help="with --recompute: seed of the shard sample (default 0)")
+    v.add_argument("--seed", type=int, help="with --recompute: seed of the shard sample (default 0)")
     v.add_argument("--force", action="store_true", help="with --recompute: compare even if the teacher's digests differ from the manifest")
     _teacher_flags(v)
     v.set_defaults(func=cmd_verify)
@@ -447,8 +348,8 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("diff", help="compare two caches by verified content (exit 1 when they differ or either is damaged)")
     d.add_argument("a", help="first cache")
     d.add_argument("b", help="second cache")
-    d.add_argument("--workers", type=int, default=os.cpu_count() or 2,
-                   help="parallel shard checks per cache, as for verify (default: CPU count)")
+    d.add_argument("--threads", "--workers", dest="threads", type=int, default=os.cpu_count() or 2, metavar="N",
+                   help="threads checking shards per cache, as for verify (default: CPU count; --workers is the old spelling)")
     d.add_argument("--json", action="store_true", help="print JSON")
     d.set_defaults(func=cmd_diff)
 
@@ -457,7 +358,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: loopback only, so exposing caches is a deliberate choice)")
     s.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     s.add_argument("--token-file", help="file holding the bearer token clients must send (default: no authentication)")
-    s.add_argument("--workers", type=int, default=1, help="server processes sharing the port (default 1; more serve more concurrent streams, up to the cores)")
+    s.add_argument("--workers", type=int, default=1, help="server processes (not threads) sharing the port (default 1; more serve "
+                   "more concurrent streams, up to the cores)")
     s.add_argument("--max-connections", type=int, default=1024,
                    help="open connections per worker (default 1024); beyond it, connections waiting for a request are closed oldest first")
     s.add_argument("--header-timeout", type=float, default=10.0, metavar="SECONDS",
@@ -465,86 +367,19 @@ def _parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_serve)
 
     _add_checkpoint_commands(sub)
-    # -- recovery (cachekit.recover) --
-    r = sub.add_parser("recover", help="train a pruned student from a cache alone: SFT or SFT+KD, LoRA or full fine-tuning")
-    r.add_argument("--cache", required=True, help="training cache: a path, fsspec URL or http(s):// URL from cachekit serve")
-    r.add_argument("--student", required=True, help="student checkpoint directory (a pruned student, or a dense model as its own student)")
-    r.add_argument("--objective", required=True, help="sft (task loss only) or sft+kd (plus lambda * MSE to the cached teacher states)")
-    r.add_argument("--lambda", dest="lam", type=float, help="KD weight after the ramp (default: 3 for OFT, 2 for CogACT, the paper's)")
-    r.add_argument("--ramp-steps", type=int, default=0, help="steps over which lambda ramps linearly from 0 (default 0: constant)")
-    r.add_argument("--steps", type=int, required=True, help="optimizer steps in total (a --resume may raise it)")
-    r.add_argument("--batch-size", type=int, default=8, help="rows per step per rank (default 8, OpenVLA-OFT's per-GPU batch)")
-    r.add_argument("--lr", type=float, default=5e-4, help="AdamW learning rate (default 5e-4, upstream OFT's LoRA rate)")
-    r.add_argument("--lr-decay-step", type=int, help="drop the rate 10x after this step (upstream OFT: 100000; default: constant)")
-    r.add_argument("--lora-rank", type=int, default=32, help="LoRA rank (default 32, the paper's)")
-    r.add_argument("--lora-alpha", type=int, default=16, help="LoRA alpha (default 16, the paper's)")
-    r.add_argument("--full-finetune", action="store_true", help="train every weight instead of LoRA adapters (e.g. a toy teacher from scratch)")
-    r.add_argument("--head", choices=["train", "freeze"], help="train or freeze the action head (default: train for OFT, freeze for CogACT)")
-    r.add_argument("--seed", type=int, default=0, help="seed of the data order, LoRA init and CogACT's diffusion draws (default 0)")
-    r.add_argument("--num-workers", type=int, default=0, help="CacheLoader workers per rank (default 0: reads in the trainer; tiny models)")
-    r.add_argument("--cpu-threads", type=int, default=1, help="torch threads when training on the CPU (default 1, as the build: "
-                                                               "on shared cores more threads ran 10x slower; resume is bitwise with the same count)")
-    r.add_argument("--save-every", type=int, default=0, help="checkpoint every N steps (default 0: only at the end)")
-    r.add_argument("--out", required=True, help="run directory: config, log.jsonl, checkpoints, final student")
-    r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint, exactly")
-    r.add_argument("--merge", action="store_true", help="merge LoRA into the final student's weights (default: adapter kept beside them)")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
-    r.add_argument("--json", action="store_true", help="print the result as JSON")
-    r.set_defaults(func=cmd_recover)
-
-    ev = sub.add_parser("eval", help="offline metrics of a model on a held-out cache, teacher and model on the same rows")
-    ev.add_argument("--cache", required=True, help="held-out cache (e.g. cachekit build --episodes on episodes not trained on)")
-    ev.add_argument("--model", required=True, help="model checkpoint directory (a recovered student's RUN/final, or any teacher checkpoint)")
-    ev.add_argument("--batch-size", type=int, default=8, help="rows per forward pass (default 8)")
-    ev.add_argument("--seed", type=int, default=0, help="seed of CogACT's per-row diffusion draws for the action loss (default 0)")
-    ev.add_argument("--json", action="store_true", help="print JSON")
-    ev.set_defaults(func=cmd_eval)
-    # -- end of recovery --
-
-    pr = sub.add_parser("prune", help="width-prune a teacher's backbone (or drop blocks) into a student, scored on its cache")
-    pr.add_argument("--teacher", required=True, help="teacher checkpoint directory (or preset) to prune; the student is of its family")
-    pr.add_argument("--cache", help="cache built by --teacher: calibration rows for the Taylor criteria and --method depth")
-    pr.add_argument("--ratio", help="nominal fraction of heads and channels removed per block (first and last kept), e.g. 0.5 or 50%%; "
-                                    "a comma-separated list makes a --dry-run table")
-    pr.add_argument("--criterion", default="action-taylor",
-                    help="action-taylor (default: |w*grad| of the family's action loss, the path the student is judged on), "
-                         "ce-taylor (LM cross-entropy on OpenVLA action tokens, OFT only), magnitude, random")
-    pr.add_argument("--method", default="width", help="width (default: heads and channels) or depth (whole blocks by linear CKA)")
-    pr.add_argument("--target-reduction", type=float, help="with --method depth: the effective backbone reduction wanted (nearest reachable)")
-    pr.add_argument("--calib", type=int, default=512, help="calibration rows drawn from the cache (default 512, a common one-shot size)")
-    pr.add_argument("--seed", type=int, default=0, help="seed of the calibration subset, CogACT's diffusion draws and --criterion random")
-    pr.add_argument("--batch-size", type=int, default=8, help="calibration rows per backward pass (default 8, the build's batch)")
-    pr.add_argument("--draws", type=int, default=4, help="CogACT: (timestep, noise) draws per row averaged in the loss (default 4)")
-    pr.add_argument("--device", help="device to prune on (default: the current GPU, else the CPU)")
-    pr.add_argument("--out", help="student directory to create (must not exist or be empty)")
-    pr.add_argument("--dry-run", action="store_true", help="print the plan from the config alone (no weights, no cache): seconds even for 7B")
-    pr.add_argument("--force", action="store_true", help="prune even if the cache was built by another teacher (weights digest differs)")
-    pr.add_argument("--quiet", action="store_true", help="no progress bar")
-    pr.add_argument("--json", action="store_true", help="print the report as JSON")
-    pr.set_defaults(func=cmd_prune)
-
-    m = sub.add_parser("demo", help="the paper in miniature: toy teacher -> cache -> prune -> recover (SFT, SFT+KD) -> offline and closed-loop eval -> table + plot")
-    m.add_argument("--out", default="demo-out", help="working directory; everything goes under it (default ./demo-out)")
-    m.add_argument("--fresh", action="store_true", help="delete --out first and redo every stage (default: reuse finished stages)")
-    m.add_argument("--family", default="oft", help="teacher family: oft (default; toy-oft) or cogact (toy-cogact)")
-    m.add_argument("--seed", type=int, default=0, help="seed of datasets, training and episodes (default 0); same seed, same results")
-    m.add_argument("--episodes", type=int, default=48, help="training episodes of the toy dataset (default 48, ~650 rows)")
-    m.add_argument("--teacher-steps", type=int, default=2000, help="SFT steps (batch 8) training the toy teacher from its random init (default 2000)")
-    m.add_argument("--ratios", default="0.3,0.6,0.9", help="nominal pruning ratios (default 0.3,0.6,0.9: mild to collapse)")
-    m.add_argument("--criteria", default="action-taylor,magnitude", help="pruning criteria (default action-taylor,magnitude, the paper's comparison)")
-    m.add_argument("--recovery-seeds", default="0", help="recovery seeds, comma-separated (default 0; the paper tests each seed separately)")
-    m.add_argument("--recovery-steps", type=int, default=150, help="recovery steps (batch 8) per student and objective (default 150)")
-    m.add_argument("--rollout-episodes", type=int, default=12, help="closed-loop initial states per model (default 12; x variants episodes)")
-    m.add_argument("--variants", type=int, default=2, help="target colours per initial state (default 2: clustered pairs)")
-    m.add_argument("--quiet", action="store_true", help="no progress bars")
-    m.set_defaults(func=cmd_demo)
-    _loop_parsers(sub)
+    _add_model_commands(sub)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (see the module docstring, and ``cachekit.errors``)."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if getattr(args, "recompute", False):  # verify CACHE --recompute 2: the count is no longer --recompute's
+            parser.error(f"unrecognized arguments: {' '.join(extra)} (--recompute takes no value; "
+                         "the number of shards is --shards N)")
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     from . import errors as E
 
     try:
@@ -581,6 +416,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cachekit {args.command}: internal error: {type(e).__name__}: {e} "
               f"(a bug in cachekit; rerun with 'cachekit --debug {args.command} ...' for the traceback)", file=sys.stderr)
         return E.EXIT_INTERNAL
+
+
+class _Subcommands:
+    """``add_subparsers()``'s action, adding the shared flags (``--debug``) to every subcommand."""
+
+    def __init__(self, action: Any, common: argparse.ArgumentParser):
+        self.action, self.common = action, common
+
+    def add_parser(self, name: str, **kw: Any) -> argparse.ArgumentParser:
+        return self.action.add_parser(name, parents=[self.common], **kw)
 
 
 def _drop_stdout() -> None:

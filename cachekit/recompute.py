@@ -85,7 +85,7 @@ def _pick_shards(num_shards: int, count: int | None, seed: int) -> list[int]:
     if count is None or count >= num_shards:
         return list(range(num_shards))
     if count <= 0:
-        raise TeacherError(f"--recompute takes a positive number of shards or 'all', got {count}")
+        raise TeacherError(f"--shards takes a positive number of shards or 'all', got {count}")
     rng = np.random.default_rng(seed)
     return sorted(int(s) for s in rng.choice(num_shards, size=count, replace=False))
 

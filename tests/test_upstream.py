@@ -83,7 +83,10 @@ def test_upstream_cachekit_and_imported_builds_have_one_fingerprint(family, dirs
     ours, up, _ = dirs[family]
     extra = ["--tokenizer", str(dirs["tok"])] if family == "cogact" else []
     imported = tmp_path / "imported"
-    run_cli("import-teacher", str(up), str(imported), *extra)
+    res = json.loads(run_cli("import-teacher", str(up), str(imported), *extra, "--json").stdout)
+    from cachekit.teachers.checkpoint import checkpoint_digest
+
+    assert res == {"src": str(up), "path": str(imported), "weights_digest": checkpoint_digest(imported)}
     assert (imported / "model.safetensors").is_file() and (imported / "dataset_statistics.json").is_file()
     prints = {}
     for name, src, flags in (("cachekit", ours, []), ("upstream", up, extra), ("imported", imported, [])):
@@ -98,7 +101,7 @@ def test_upstream_cachekit_and_imported_builds_have_one_fingerprint(family, dirs
     assert acts["statistics"]["unnorm_key"] == "libero_10_no_noops" and acts["statistics"]["source"] == "dataset_statistics.json"
     assert acts["eps"] == 1e-8 and acts["zero"] == [False] * 4 + [True, False, False]
     assert m.provenance.teacher.config["upstream"]["layout"] in ("openvla-oft", "cogact")
-    res = json.loads(run_cli("verify", str(tmp_path / "upstream.zarr"), "--recompute", "1", "--teacher", str(up), *extra, "--json").stdout)
+    res = json.loads(run_cli("verify", str(tmp_path / "upstream.zarr"), "--recompute", "--shards", "1", "--teacher", str(up), *extra, "--json").stdout)
     assert res["ok"]
 
 

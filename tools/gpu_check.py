@@ -8,7 +8,7 @@ whatever device torch sees (on a CPU it rehearses the same steps, with 2 gloo ra
 2. for each teacher, the same build run twice in separate processes, then once under torchrun
    with every local GPU (2 gloo ranks on a CPU);
 3. ``cachekit diff`` of every build against the first: exit 0 means identical content, bit for bit;
-4. ``cachekit verify --recompute all`` of the first build: the teacher rerun from the cached inputs;
+4. ``cachekit verify --recompute`` (every shard) of the first build: the teacher rerun from the cached inputs;
 5. the wall time of each build (rows/s), with ``torch.cuda`` device names;
 6. a 7B-shaped OpenVLA-OFT teacher on random bf16 weights, written in the upstream layout (4 safetensors
    shards + index, ``module.``-prefixed action head and proprio projector ``.pt`` files, OpenVLA's
@@ -225,7 +225,7 @@ def main() -> int:
                     ok &= entry["identical_to_first"]
             ok &= rc == 0
             result["builds"][label] = entry
-        rc, _ = run(cachekit("verify", str(out / f"{name}-first.zarr"), "--recompute", "all", "--teacher", str(ckpt)), log)
+        rc, _ = run(cachekit("verify", str(out / f"{name}-first.zarr"), "--recompute", "--teacher", str(ckpt)), log)
         result["recompute_bitwise"] = rc == 0
         ok &= rc == 0
         summary["teachers"][name] = result
