@@ -18,6 +18,25 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``CACHEKIT_SKIP_TIMING=1`` skips the ``timing`` tests (wall-clock and RSS limits), which a
+    loaded machine can fail without anything being wrong; they run by default."""
+    if os.environ.get("CACHEKIT_SKIP_TIMING") == "1":
+        skip = pytest.mark.skip(reason="CACHEKIT_SKIP_TIMING=1: wall-clock and memory limits not checked")
+        for item in items:
+            if "timing" in item.keywords:
+                item.add_marker(skip)
+
+
+def free_port() -> int:
+    """A TCP port that was free on 127.0.0.1 a moment ago (for torchrun's rendezvous and test servers)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def run_cli(*args: str, check: int | None = 0, timeout: float = 300, env: dict[str, str] | None = None,
             subprocess_: bool = False) -> subprocess.CompletedProcess[str]:
     """Run ``cachekit ARGS`` and assert the exit code when ``check`` is not None.

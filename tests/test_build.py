@@ -17,7 +17,7 @@ import pytest
 from cachekit.reader import CacheReader
 from cachekit.errors import IncompleteCacheError
 
-from .conftest import REPO, copy_dataset, run_cli, set_info, write_lerobot_dataset
+from .conftest import REPO, copy_dataset, free_port, run_cli, set_info, write_lerobot_dataset
 
 FAST = ["--num-workers", "0", "--quiet", "--shard-rows", "16", "--batch-size", "4"]
 
@@ -263,7 +263,7 @@ def test_bad_flags(toy_root: Path, tmp_path: Path) -> None:
 
 def test_torchrun_two_ranks_match_one(oft_cache: Path, toy_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp.zarr"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517", "-m", "cachekit", "build",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port()), "-m", "cachekit", "build",
            "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *FAST]
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr
@@ -284,7 +284,7 @@ def test_a_rank_that_dies_leaves_a_resumable_cache(oft_cache: Path, toy_root: Pa
 
     out = tmp_path / "ddp-killed.zarr"
     small = ["--num-workers", "0", "--quiet", "--shard-rows", "8", "--chunk-rows", "8", "--batch-size", "4"]
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519", "-m", "cachekit", "build",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port()), "-m", "cachekit", "build",
            "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), *small]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})

@@ -501,6 +501,7 @@ def test_s3_via_local_moto_server(cache):
 # -- memory ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.timing
 def test_memory_stays_bounded_on_a_cache_larger_than_the_window(tmp_path):
     psutil = pytest.importorskip("psutil")
     row = 96 * 1024

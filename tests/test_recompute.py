@@ -15,7 +15,7 @@ import torch
 from cachekit.recompute import ulps
 from cachekit.dtypes import numpy_dtype
 
-from .conftest import REPO, run_cli
+from .conftest import REPO, free_port, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_transformer_teacher_builds_the_same_in_any_process(toy_root: Path, tmp_
         one = json.loads(run_cli("build", *args, "--out", str(tmp_path / "one.zarr"), "--json").stdout)
     finally:
         torch.set_num_threads(before)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29523", "-m", "cachekit",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port()), "-m", "cachekit",
            "build", *args, "--out", str(tmp_path / "ddp.zarr")]
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
                          env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})

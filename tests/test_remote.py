@@ -274,10 +274,13 @@ def test_receive_buffers_are_reused_only_once_nothing_refers_to_them():
     del a
     b = pool.take(2 << 20)
     assert b.ctypes.data != first  # still referenced through a view: never handed out twice
+    second = b.ctypes.data
     del view, b
-    assert pool.take(2 << 20).ctypes.data in {first, *(x.ctypes.data for x in pool.bufs)}
-    pool.take(5 << 20)  # other sizes: idle buffers beyond the limit are let go
-    assert sum(x.size for x in pool.bufs if sys.getrefcount(x) <= 3) <= 8 << 20
+    assert pool.take(2 << 20).ctypes.data == first  # both idle now: the first fitting one is handed out again
+    assert [x.ctypes.data for x in pool.bufs] == [first, second]  # and nothing new was allocated
+    assert pool.take(3 << 19).ctypes.data == first  # a buffer up to 1.5x the request still fits it
+    pool.take(5 << 20)  # other sizes: idle buffers beyond the 8 MiB limit are let go, newest first
+    assert [x.size for x in pool.bufs] == [2 << 20, 5 << 20] and pool.bufs[0].ctypes.data == first
 
 
 def test_byte_ranges():
@@ -501,6 +504,7 @@ def big(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.nd
 
 
 @pytest.mark.slow
+@pytest.mark.timing
 def test_sixteen_concurrent_clients(big):
     """16 readers (threads) for a bounded time against one server process: no errors, every payload
     checked against the source, memory of the server and of the clients bounded."""

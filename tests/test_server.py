@@ -198,9 +198,16 @@ def test_healthz_and_openapi(client: httpx.Client) -> None:
             "/v1/caches/{name}/objects/{key}"} <= paths
     assert set(spec["paths"]["/v1/caches/{name}/objects/{key}"]) == {"get", "head"}
     assert {"206", "304", "409", "416"} <= set(spec["paths"]["/v1/caches/{name}/objects/{key}"]["get"]["responses"])
-    docs = (REPO / "docs" / "server.md").read_text()
-    for p in paths:  # the reference documents every endpoint
-        assert f"`{p}`" in docs or f"`GET {p}`" in docs or p in docs, p
+    # the reference's endpoint table lists exactly the schema's operations (a HEAD the schema has must
+    # be in the table; GET-only rows get HEAD from "every endpoint answers HEAD like GET")
+    docs = (REPO / "docs" / "server.md").read_text().split("## Endpoints", 1)[1].split("\n## ", 1)[0]
+    documented: dict[str, set[str]] = {}
+    for line in docs.splitlines():
+        cell = line.split("|")[1] if line.startswith("| `") else ""
+        if path := re.search(r"(/\S*?)`", cell):
+            documented[path.group(1)] = set(re.findall(r"\b(GET|HEAD|POST|PUT|PATCH|DELETE)\b", cell))
+    assert documented == {p: {m.upper() for m in ops} for p, ops in spec["paths"].items()}
+    assert "Every endpoint answers `HEAD` like `GET` without a body." in docs
 
 
 # -- objects: whole, ranges, validators ----------------------------------------------------------------
@@ -883,6 +890,7 @@ def big_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.timing
 def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
     """`cachekit serve --workers 2`: 16 concurrent clients for a bounded time, every payload verified,
     both workers serving, memory of the server and of the clients bounded."""

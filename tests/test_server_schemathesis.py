@@ -1,7 +1,7 @@
 """The HTTP API against its own OpenAPI schema, by property-based fuzzing (schemathesis).
 
-schemathesis is not in requirements.lock yet: this module is skipped when it is not installed.
-Pinned for it: ``schemathesis==4.32.5`` (test extra). It loads ``/openapi.json`` from a live
+schemathesis is in the ``test`` extra and pinned in requirements.lock, so this module always runs
+(an import error fails it, never skips it). It loads ``/openapi.json`` from a live
 server (uvicorn on 127.0.0.1, the root of tests/test_server.py plus a cache named like the schema's
 examples) and, for every operation, checks that no generated request gets a 5xx, and that every
 status code, content type, header and JSON body is one the schema documents. Unsupported methods
@@ -17,14 +17,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-schemathesis = pytest.importorskip("schemathesis")
+import schemathesis
+from hypothesis import HealthCheck, given, settings
 
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from cachekit.server import ServerConfig
 
-from cachekit.server import ServerConfig  # noqa: E402
-
-from ._factories import random_arrays, write_cache  # noqa: E402
-from .test_server import build_root, live_server  # noqa: E402
+from ._factories import random_arrays, write_cache
+from .test_server import build_root, live_server
 
 
 @pytest.fixture(scope="module")
@@ -48,14 +47,23 @@ OPERATIONS = [
 ]
 
 
+CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
+          "response_headers_conformance", "response_schema_conformance", "unsupported_method")
+
+
 def _checks() -> list[Any]:
     from schemathesis import checks as core
     from schemathesis.specs.openapi import checks as openapi
 
-    names = ["not_a_server_error", "status_code_conformance", "content_type_conformance",
-             "response_headers_conformance", "response_schema_conformance", "unsupported_method"]
-    found = [getattr(core, n, None) or getattr(openapi, n, None) for n in names]
-    return [c for c in found if c is not None]
+    found = {n: getattr(core, n, None) or getattr(openapi, n, None) for n in CHECKS}
+    missing = [n for n, c in found.items() if c is None]
+    if missing:  # a renamed check must fail here, not quietly shrink what is checked
+        raise AssertionError(f"schemathesis {schemathesis.__version__} has no check named {missing}")
+    return list(found.values())
+
+
+def test_every_check_exists() -> None:
+    assert len(_checks()) == len(CHECKS) == 6
 
 
 def _run(strategy: Any, examples: int) -> None:

@@ -54,14 +54,28 @@ def episode_lengths(data: dict[str, np.ndarray]) -> list[int]:
     return np.bincount(data["episode_index"]).tolist()
 
 
+BUILD_SECONDS: list[float] = []  # the root fixture's build time, for test_default_dataset_builds_in_seconds
+
+
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     start = time.perf_counter()
     out = toy.make_toy_dataset(tmp_path_factory.mktemp("toy") / "ds", episodes=EPISODES, seed=SEED)
+    BUILD_SECONDS.append(time.perf_counter() - start)
+    return out
+
+
+@pytest.fixture(scope="module")
+def again(tmp_path_factory) -> Path:
+    """A second build of the default dataset, same seed."""
+    return toy.make_toy_dataset(tmp_path_factory.mktemp("again") / "ds", episodes=EPISODES, seed=SEED)
+
+
+@pytest.mark.timing
+def test_default_dataset_builds_in_seconds(root):
     # The brief: "the default (8 episodes) must build in a few seconds" (measured ~1.2 s here,
     # lerobot's import excluded; the first call also pays a few seconds of imports).
-    assert time.perf_counter() - start < 30
-    return out
+    assert BUILD_SECONDS and BUILD_SECONDS[0] < 30
 
 
 @pytest.fixture(scope="module")
@@ -187,28 +201,33 @@ def test_action_chunks_and_padding(root, rollouts):
 # ── determinism and the expert ────────────────────────────────────────────────────────────────────
 
 
-def test_builds_are_deterministic(root, tmp_path):
-    again = toy.make_toy_dataset(tmp_path / "again", episodes=EPISODES, seed=SEED)
+def test_builds_are_deterministic(root, again, tmp_path):
     a, b = read_data(root), read_data(again)
     assert episode_lengths(a) == episode_lengths(b)
     for name in ("observation.state", "action", "task_index", "timestamp"):
         assert a[name].tobytes() == b[name].tobytes(), name
-    # With libsvtav1 (lerobot's default) the MP4 files, hence the decoded frames, are bitwise equal
-    # too. The h264 fallback (PyAV builds without SVT-AV1) is documented as not reproducible.
+    other = read_data(toy.make_toy_dataset(tmp_path / "other", episodes=4, seed=SEED + 1))
+    n = min(len(a["observation.state"]), len(other["observation.state"]))
+    assert not np.array_equal(a["observation.state"][:n], other["observation.state"][:n])
+
+
+def test_av1_videos_are_bitwise_reproducible(root, again):
+    # With libsvtav1 (lerobot's default) the MP4 files, hence the decoded frames, are bitwise equal.
+    # The h264 fallback (PyAV builds without SVT-AV1) is documented as not reproducible: then this
+    # test says so by skipping, and a build that fell back although SVT-AV1 is there fails it.
+    from lerobot.datasets import detect_available_encoders_pyav
+
+    if "libsvtav1" not in detect_available_encoders_pyav(["libsvtav1"]):
+        pytest.skip("this PyAV build has no libsvtav1: the toy videos use a fallback codec, not reproducible bitwise")
     ds_a = toy.load_toy_dataset(root, return_uint8=True)
     ds_b = toy.load_toy_dataset(again, return_uint8=True)
     for key in KEYS:
-        if ds_a.meta.features[key]["info"]["video.codec"] != "av1":
-            continue
+        assert ds_a.meta.features[key]["info"]["video.codec"] == "av1", key
         files_a = sorted((root / "videos" / key).rglob("*.mp4"))
         files_b = sorted((again / "videos" / key).rglob("*.mp4"))
         assert [f.read_bytes() for f in files_a] == [f.read_bytes() for f in files_b], key
         for idx in (0, len(ds_a) // 2, len(ds_a) - 1):
             assert torch.equal(ds_a[idx][key], ds_b[idx][key])
-
-    other = read_data(toy.make_toy_dataset(tmp_path / "other", episodes=4, seed=SEED + 1))
-    n = min(len(a["observation.state"]), len(other["observation.state"]))
-    assert not np.array_equal(a["observation.state"][:n], other["observation.state"][:n])
 
 
 def test_expert_succeeds_with_varied_lengths(root):
@@ -346,6 +365,7 @@ def test_step_semantics():
         (oa, _), (ob, _) = a.step(act_a), b.step(act_b)
 
 
+@pytest.mark.timing
 def test_rendering_is_fast():
     env = toy.ToyEnv(SIZE)
     env.reset(0, 0)
