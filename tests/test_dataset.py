@@ -150,15 +150,48 @@ def test_subset_is_reproducible_and_distinct(cache):
 
 # -- the sampler's policy (plans only, no reads) ---------------------------------------------------
 
+# splitmix64.c (Vigna, https://prng.di.unimi.it/splitmix64.c) from state 1234567: its first five
+# outputs as published (Rosetta Code's "Pseudo-random numbers/Splitmix64" task quotes the same five)
+SPLITMIX64_1234567 = [6457827717110365317, 3203168211198807973, 9817491932198370423, 4593380528125082431,
+                      16408922859458223821]
 
-@pytest.mark.parametrize("rows", [192, 203, 7])
+
+def splitmix64(state: int, n: int) -> list[int]:
+    """The reference generator in plain Python integers: ``state += golden; return mix(state)``."""
+    out, mask = [], (1 << 64) - 1
+    for _ in range(n):
+        state = (state + 0x9E3779B97F4A7C15) & mask
+        z = ((state ^ (state >> 30)) * 0xBF58476D1CE4E5B9) & mask
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+        out.append(z ^ (z >> 31))
+    return out
+
+
+def test_random_keys_are_splitmix64_known_answers():
+    from cachekit.sampler import random_keys
+
+    assert splitmix64(1234567, 5) == SPLITMIX64_1234567  # the reference is the published generator
+    # one word w seeds the stream at splitmix64's first output from state w; keys k = 1..n follow it
+    assert random_keys(5, 1234567).tolist() == splitmix64(SPLITMIX64_1234567[0], 5)
+    assert random_keys(3, 0).tolist() == splitmix64(splitmix64(0, 1)[0], 3)
+    assert splitmix64(0, 1) == [0xE220A8397B1DCDAF]  # splitmix64.c from state 0
+    # more words chain: each is xored into the state and stepped once
+    h = 0
+    for w in (7, 2**64 - 1, 3):
+        h = splitmix64(h ^ w, 1)[0]
+    assert random_keys(4, 7, -1, 3).tolist() == splitmix64(h, 4)  # -1: words are taken mod 2**64
+
+
+@pytest.mark.parametrize("rows", [192, 203, 7, 3])  # 3: fewer rows than ranks (world 4)
 @pytest.mark.parametrize("world,workers", [(1, 0), (2, 2), (3, 1), (4, 3)])
 @pytest.mark.parametrize("drop_last", [False, True])
 def test_every_row_once_per_epoch(cache, rows, world, workers, drop_last):
     path, _ = cache
     ds = CacheDataset(path, arrays=["index/row"], rows=np.arange(rows))
     layout = ds.sampling_layout()
-    if drop_last and rows < world:
+    if drop_last and rows < world:  # nothing to give every rank the same number of rows: refused, not an empty epoch
+        with pytest.raises(ConfigError, match=f"^{rows} rows cannot be split over {world} ranks with drop_last=True$"):
+            plan_epoch(layout, seed=3, epoch=1, batch_size=5, world_size=world, rank=0, num_workers=workers, drop_last=True)
         return
     plans = [plan_epoch(layout, seed=3, epoch=1, batch_size=5, world_size=world, rank=r, num_workers=workers,
                         window_shards=2, drop_last=drop_last) for r in range(world)]
@@ -172,7 +205,7 @@ def test_every_row_once_per_epoch(cache, rows, world, workers, drop_last):
         assert counts.max() == 1 and counts.sum() == ns * world
     else:
         assert counts.min() >= 1 and counts.sum() == ns * world  # every row, the remainder padded by repeats
-        assert (counts > 1).sum() == ns * world - rows or rows < world
+        assert (counts > 1).sum() == ns * world - rows
     for p in plans:  # batches are sets (sorted) of batch_size rows, the last may be short
         assert all(np.all(np.diff(b) >= 0) for b in p.batches)
         assert all(b.size == 5 for b in p.batches[:-1])

@@ -20,10 +20,22 @@ def test_plan_without_dataset_gives_exact_oft_sizes() -> None:
 
 
 def test_plan_with_dataset_measures(toy_root: Path) -> None:
-    p = json.loads(run_cli("plan", "--teacher", "synthetic-cogact", "--dataset", str(toy_root), "--sample-rows", "8", "--json").stdout)
-    assert p["measured"] and p["sample_rows"] == 8 and p["forward_rows_per_s"] > 0 and p["estimated_build_s"] > 0
+    p = json.loads(run_cli("plan", "--teacher", "synthetic-cogact", "--dataset", str(toy_root), "--sample-rows", "8",
+                           "--num-workers", "3", "--shard-rows", "16", "--json").stdout)
+    rows = json.loads((toy_root / "meta" / "info.json").read_text())["total_frames"]
+    assert p["measured"] and p["sample_rows"] == 8 and p["rows"] == rows and p["shards"] == -(-rows // 16)
+    # the estimate is the slower of the two measured stages (decode + prepare scales with the workers)
+    prep, fwd = p["prepare_rows_per_s"], p["forward_rows_per_s"]
+    assert p["estimated_rows_per_s"] == min(3 * prep, fwd)
+    assert p["bottleneck"] == ("teacher forward" if fwd <= 3 * prep else "decode + prepare")
+    assert p["estimated_build_s"] == rows / p["estimated_rows_per_s"]
+    for a in p["arrays"]:
+        assert a["logical_bytes"] == a["bytes_per_row"] * rows, a["name"]
+        assert a["estimated_stored_bytes"] == a["logical_bytes"] / a["ratio"], a["name"]
+        if a["codec"] == "none":
+            assert a["ratio"] == 1.0, a["name"]
     frames = next(a for a in p["arrays"] if a["name"] == "inputs/image_primary")
-    assert frames["ratio"] > 1.5  # rendered frames compress; the plan measured it
+    assert frames["bytes_per_row"] == 224 * 224 * 3 and frames["ratio"] > 1.5  # rendered frames compress; measured
 
 
 def test_plan_needs_rows_or_dataset() -> None:

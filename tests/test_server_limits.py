@@ -21,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
-from cachekit.schemas import ErrorBody
+from cachekit.schemas import ErrorBody, Health
 from cachekit.server import ServerConfig
 from cachekit.server.protocol import RateLimitFilter
 
@@ -179,22 +179,23 @@ def test_keep_alive_then_the_deadline_applies_again(small) -> None:
     s.close()
 
 
-@pytest.mark.parametrize("headers, status", [
-    ({"X-Big": "a" * 1_000_000}, 431),
-    ({f"x-h{i}": "v" for i in range(10_000)}, 431),
-    ({"X-Big": "a" * 5000}, 431),
-    ({f"x-h{i}": "v" for i in range(21)}, 431),
-    ({"X-Fits": "a" * 3000}, 200),
-    ({f"x-h{i}": "v" for i in range(15)}, 200),
+@pytest.mark.parametrize("headers, status, limit", [
+    ({"X-Big": "a" * 1_000_000}, 431, "exceed 4096 bytes"),
+    ({f"x-h{i}": "v" for i in range(10_000)}, 431, "more than 20 header fields"),  # the count trips first
+    ({"X-Big": "a" * 5000}, 431, "exceed 4096 bytes"),
+    ({f"x-h{i}": "v" for i in range(21)}, 431, "more than 20 header fields"),
+    ({"X-Fits": "a" * 3000}, 200, None),
+    ({f"x-h{i}": "v" for i in range(15)}, 200, None),
 ], ids=["1MB", "10k-fields", "5KB", "21-fields", "3KB", "15-fields"])
-def test_request_heads_are_bounded(small, headers: dict[str, str], status: int) -> None:
+def test_request_heads_are_bounded(small, headers: dict[str, str], status: int, limit: str | None) -> None:
     base, _ = small
     r = httpx.get(base + "/healthz", headers=headers, timeout=10)
     assert r.status_code == status, r.text[:200]
-    if status != 200:
+    if limit is None:
+        assert Health.model_validate_json(r.content).status == "ok"
+    else:
         err = ErrorBody.model_validate_json(r.content).error
-        assert err.status == 431 and err.code == "bad_request"
-        assert ("exceed 4096 bytes" in err.message) or ("more than 20 header fields" in err.message)
+        assert err.status == 431 and err.code == "bad_request" and limit in err.message, err.message
 
 
 def test_repeated_log_messages_are_rate_limited() -> None:

@@ -325,6 +325,26 @@ def test_checkpoint_statistics_normalize_with_upstreams_formula(dirs):
     assert p[0] == np.float32(2 * 1.5 / (2 + 1e-8) - 1) and p[1] == -1.0 and p[7] == 0.0  # min == max (0.5): zeroed
 
 
+def test_normalize_and_unnormalize_known_answers_with_upstreams_eps():
+    """Values worked by hand from upstream's rules: training normalizes with
+    ``clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` where ``mask`` (RLDS ``normalize_action_and_proprio``),
+    deployment un-normalizes with ``0.5 (n + 1) (q99 - q01 + 1e-8) + q01`` where ``mask``
+    (OpenVLA-OFT's ``_unnormalize_actions``)."""
+    from cachekit.teachers.base import ActionNormalizer
+
+    norm = ActionNormalizer(q01=(-0.5, 0.2, 0.0), q99=(1.5, 0.2, 1.0), mask=(True, True, False), eps=1e-8)
+    # 2 * 1.5 / 2 - 1 = 0.5; q01 == q99: x == q01 -> -1 and x > q01 -> +1 (the 1e-8 is the whole span); unmasked: raw
+    assert norm(np.array([1.0, 0.2, 0.7], np.float32)).tolist() == [0.5, -1.0, np.float32(0.7)]
+    assert norm(np.array([-1.0, 0.25, 0.7], np.float32)).tolist() == [-1.0, 1.0, np.float32(0.7)]  # clipped
+    # 0.5 * 1.5 * 2.00000001 - 0.5 = 1.0000000075; 0.5 * 1 * 1e-8 + 0.2 = 0.200000005; unmasked: as given
+    assert norm.inverse(np.array([0.5, 0.0, 0.3], np.float32)).tolist() == [1.0, np.float32(0.2), np.float32(0.3)]
+    # and on many values, upstream's formula in float64 (as upstream evaluates it: numpy arrays of the json lists)
+    n = np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32)
+    lo, hi = np.array([-0.5, 0.2, 0.0]), np.array([1.5, 0.2, 1.0])
+    want = np.where([True, True, False], 0.5 * (n + 1) * (hi - lo + 1e-8) + lo, n)
+    np.testing.assert_allclose(norm.inverse(n), want, rtol=0, atol=2e-7)
+
+
 def test_dataset_statistics_kind_is_recorded_honestly():
     t = load_teacher("tiny-oft")
     t.bind({"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}})
