@@ -67,10 +67,80 @@ def test_oft_cache_layout_and_index(oft_cache: Path, toy_root: Path) -> None:
     want = np.array([[f + k >= lengths[e] for k in range(8)] for e, f in zip(ep, fr, strict=True)])
     assert np.array_equal(pad, want)
     prov = info["provenance"]
+    assert prov["build"]["deterministic"] == {"torch_seed": 0, "deterministic_algorithms": True, "cudnn_benchmark": False,
+                                              "tf32": False, "cpu_threads": 1, "eval_mode": True, "batches_aligned_to_shards": True}
     assert prov["dataset"]["key_map"] == {"primary": "observation.images.image", "wrist": "observation.images.wrist_image",
                                           "state": "observation.state", "action": "action"}
-    assert prov["build"]["deterministic"]["deterministic_algorithms"] is True
-    assert len(prov["dataset"]["source_digest"]) == 32
+    assert prov["dataset"]["source_digest"] == independent_source_digest(toy_root, r.manifest, 16)
+
+
+def independent_source_digest(root: Path, manifest, shard_rows: int) -> str:
+    """The cache's source digest recomputed from lerobot's own LeRobotDataset (not cachekit's source
+    reader): per row xxh3-64 over the decoded frames (HWC uint8, cameras in the teacher's order), state,
+    action chunk, pad mask and task text; per shard xxh3-128 over those (little-endian uint64); then
+    xxh3-128 over the shard digests -- as docs/format.md describes it."""
+    import xxhash
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from cachekit.source import default_video_backend
+
+    keys = manifest.provenance.dataset.key_map
+    fps, horizon = manifest.provenance.dataset.fps, manifest.provenance.dataset.action_horizon
+    ds = LeRobotDataset("local/toy", root=root, delta_timestamps={keys["action"]: [k / fps for k in range(horizon)]},
+                        return_uint8=True, video_backend=default_video_backend())
+    rows = []
+    for i in range(len(ds)):
+        item = ds[i]
+        h = xxhash.xxh3_64()
+        for cam in ("primary", "wrist"):
+            h.update(np.ascontiguousarray(item[keys[cam]].numpy().transpose(1, 2, 0)))
+        for part in (item[keys["state"]].numpy(), item[keys["action"]].numpy(), item[f"{keys['action']}_is_pad"].numpy()):
+            h.update(np.ascontiguousarray(part))
+        h.update(item["task"].encode())
+        rows.append(h.intdigest())
+    shards = [xxhash.xxh3_128_hexdigest(np.array(rows[s:s + shard_rows], "<u8").tobytes()) for s in range(0, len(rows), shard_rows)]
+    assert shards == [rec.source_digest for rec in manifest.shards]
+    total = xxhash.xxh3_128()
+    for d in shards:
+        total.update(bytes.fromhex(d))
+    return total.hexdigest()
+
+
+def test_determinism_settings_recorded_are_those_the_teacher_ran_under(toy_root: Path, tmp_path: Path, monkeypatch) -> None:
+    """The provenance's ``deterministic`` block is what was in effect during every forward pass."""
+    import torch
+
+    from cachekit.build import BuildOptions, build as build_cache
+    from cachekit.teachers.synthetic import SyntheticTeacher
+
+    seen = []
+    forward = SyntheticTeacher.forward
+
+    def recording(self, batch):
+        seen.append({"deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
+                     "cudnn_benchmark": torch.backends.cudnn.benchmark,
+                     "tf32": torch.backends.cuda.matmul.allow_tf32 or torch.backends.cudnn.allow_tf32,
+                     "cpu_threads": torch.get_num_threads(),
+                     "cudnn_deterministic": torch.backends.cudnn.deterministic,
+                     "cublas_workspace": os.environ.get("CUBLAS_WORKSPACE_CONFIG")})
+        return forward(self, batch)
+
+    monkeypatch.setattr(SyntheticTeacher, "forward", recording)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(False)  # the opposite of what a build needs, so the build must set it
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", True)
+    try:
+        m = build_cache(BuildOptions(dataset=str(toy_root), teacher="synthetic-oft", out=str(tmp_path / "d.zarr"), shard_rows=16,
+                                     batch_size=4, num_workers=0, progress=False, episodes=[0]), log=lambda _: None)
+    finally:
+        torch.use_deterministic_algorithms(before)
+    det = m.provenance.build.deterministic
+    assert seen and all(s == seen[0] for s in seen)
+    in_effect = seen[0]
+    assert {k: in_effect[k] for k in ("deterministic_algorithms", "cudnn_benchmark", "tf32", "cpu_threads")} == \
+        {k: det[k] for k in ("deterministic_algorithms", "cudnn_benchmark", "tf32", "cpu_threads")}
+    assert in_effect["deterministic_algorithms"] is True and in_effect["cpu_threads"] == 1 and in_effect["cudnn_deterministic"]
+    assert in_effect["cublas_workspace"] in (":4096:8", ":16:8")  # a caller's own deterministic setting is kept
 
 
 def test_cached_inputs_are_exactly_what_prepare_produced(oft_cache: Path, toy_root: Path) -> None:
