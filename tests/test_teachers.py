@@ -154,17 +154,21 @@ def test_targets_and_episode_end_mask(teacher, rows, batch):
 
 
 def test_frames_and_load_time_normalization(teacher, rows, batch):
-    """Frames: PIL resize (OFT: then the centre 0.9-area crop resized back); collate: each tower's mean/std."""
-    from PIL import Image
+    """Frames: resized (OFT: Lanczos, then the centre 0.9-area crop resized back bilinearly; CogACT:
+    bicubic), bit for bit what tests/_resample.py's numpy resampler (independent of PIL) computes;
+    collate: each tower's mean/std."""
+    from ._resample import resize
 
     c = teacher.config
     S = c.image_size
-    filt = {"lanczos": Image.LANCZOS, "bicubic": Image.BICUBIC}[c.resize]
-    img = Image.fromarray(rows[0].images["primary"]).resize((S, S), filt)
-    if teacher.family == "oft":
-        side = S * 0.9**0.5
-        img = img.resize((S, S), Image.BILINEAR, box=((S - side) / 2, (S - side) / 2, (S + side) / 2, (S + side) / 2))
-    assert np.array_equal(batch["inputs/image_primary"][0].numpy(), np.asarray(img))
+    assert c.resize == {"oft": "lanczos", "cogact": "bicubic"}[teacher.family]
+    for i, row in enumerate(rows):
+        for cam in teacher.spec.cameras:
+            img = resize(row.images[cam], (S, S), c.resize)
+            if teacher.family == "oft":
+                side = S * 0.9**0.5
+                img = resize(img, (S, S), "bilinear", box=((S - side) / 2, (S - side) / 2, (S + side) / 2, (S + side) / 2))
+            assert np.array_equal(batch[f"inputs/image_{cam}"][i].numpy(), img), (i, cam)
     x = teacher.collate(inputs_of(batch))["inputs/image_primary"]
     assert x.shape == (len(rows), 3 * len(c.vision), S, S) and x.dtype == torch.float32
     raw = batch["inputs/image_primary"].permute(0, 3, 1, 2).double() / 255
