@@ -223,7 +223,10 @@ def test_whole_object_headers_and_bytes(client: httpx.Client, served_root: Path)
     assert r.headers["accept-ranges"] == "bytes"
     assert r.headers["x-cachekit-digest"] == f"xxh3-128={xxhash.xxh3_128_hexdigest(want)}"
     fingerprint = client.get("/v1/caches/good.zarr").json()["fingerprint"]
-    assert re.fullmatch(rf'"{fingerprint}-[0-9a-f]{{16}}"', r.headers["etag"])
+    manifest_digest = CacheReader(str(served_root / "good.zarr")).manifest.manifest_digest
+    # the documented tag: fingerprint, then xxh3-64 of "manifest digest|key|size" (no mtime: replicas agree)
+    tag = xxhash.xxh3_64_hexdigest(f"{manifest_digest}|{key}|{len(want)}".encode())
+    assert r.headers["etag"] == f'"{fingerprint}-{tag}"'
     meta = client.get(f"{OBJ}/zarr.json")
     assert meta.headers["content-type"] == "application/json"
     assert meta.content == (served_root / "good.zarr" / "zarr.json").read_bytes()
