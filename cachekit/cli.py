@@ -22,8 +22,6 @@ from .cli_models import emit as _emit
 __all__ = ["main"]
 
 
-
-
 def cmd_toy_dataset(a: argparse.Namespace) -> int:
     """Write the embedded toy LeRobot dataset."""
     from .toy import make_toy_dataset

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,7 @@ import cachekit
 from cachekit.cli import _parser, main
 from cachekit.errors import EXIT_USAGE, CacheNotFoundError
 
-from .conftest import run_cli
+from .conftest import REPO, run_cli
 
 # subcommands without --json, and why: neither prints a result a script would read
 NO_JSON = {
@@ -24,7 +25,8 @@ NO_JSON = {
 
 def test_version_in_a_fresh_interpreter() -> None:
     proc = run_cli("--version", subprocess_=True)
-    assert proc.stdout == f"cachekit {cachekit.__version__}\n" and cachekit.__version__ == "0.1.0"
+    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    assert proc.stdout == f"cachekit {version}\n" and cachekit.__version__ == version
 
 
 @pytest.mark.parametrize("where", ["before", "after"])
