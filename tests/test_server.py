@@ -198,9 +198,16 @@ def test_healthz_and_openapi(client: httpx.Client) -> None:
             "/v1/caches/{name}/objects/{key}"} <= paths
     assert set(spec["paths"]["/v1/caches/{name}/objects/{key}"]) == {"get", "head"}
     assert {"206", "304", "409", "416"} <= set(spec["paths"]["/v1/caches/{name}/objects/{key}"]["get"]["responses"])
-    docs = (REPO / "docs" / "server.md").read_text()
-    for p in paths:  # the reference documents every endpoint
-        assert f"`{p}`" in docs or f"`GET {p}`" in docs or p in docs, p
+    # the reference's endpoint table lists exactly the schema's operations (a HEAD the schema has must
+    # be in the table; GET-only rows get HEAD from "every endpoint answers HEAD like GET")
+    docs = (REPO / "docs" / "server.md").read_text().split("## Endpoints", 1)[1].split("\n## ", 1)[0]
+    documented: dict[str, set[str]] = {}
+    for line in docs.splitlines():
+        cell = line.split("|")[1] if line.startswith("| `") else ""
+        if path := re.search(r"(/\S*?)`", cell):
+            documented[path.group(1)] = set(re.findall(r"\b(GET|HEAD|POST|PUT|PATCH|DELETE)\b", cell))
+    assert documented == {p: {m.upper() for m in ops} for p, ops in spec["paths"].items()}
+    assert "Every endpoint answers `HEAD` like `GET` without a body." in docs
 
 
 # -- objects: whole, ranges, validators ----------------------------------------------------------------
@@ -216,7 +223,10 @@ def test_whole_object_headers_and_bytes(client: httpx.Client, served_root: Path)
     assert r.headers["accept-ranges"] == "bytes"
     assert r.headers["x-cachekit-digest"] == f"xxh3-128={xxhash.xxh3_128_hexdigest(want)}"
     fingerprint = client.get("/v1/caches/good.zarr").json()["fingerprint"]
-    assert re.fullmatch(rf'"{fingerprint}-[0-9a-f]{{16}}"', r.headers["etag"])
+    manifest_digest = CacheReader(str(served_root / "good.zarr")).manifest.manifest_digest
+    # the documented tag: fingerprint, then xxh3-64 of "manifest digest|key|size" (no mtime: replicas agree)
+    tag = xxhash.xxh3_64_hexdigest(f"{manifest_digest}|{key}|{len(want)}".encode())
+    assert r.headers["etag"] == f'"{fingerprint}-{tag}"'
     meta = client.get(f"{OBJ}/zarr.json")
     assert meta.headers["content-type"] == "application/json"
     assert meta.content == (served_root / "good.zarr" / "zarr.json").read_bytes()
@@ -883,6 +893,7 @@ def big_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.timing
 def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
     """`cachekit serve --workers 2`: 16 concurrent clients for a bounded time, every payload verified,
     both workers serving, memory of the server and of the clients bounded."""

@@ -83,7 +83,10 @@ def test_upstream_cachekit_and_imported_builds_have_one_fingerprint(family, dirs
     ours, up, _ = dirs[family]
     extra = ["--tokenizer", str(dirs["tok"])] if family == "cogact" else []
     imported = tmp_path / "imported"
-    run_cli("import-teacher", str(up), str(imported), *extra)
+    res = json.loads(run_cli("import-teacher", str(up), str(imported), *extra, "--json").stdout)
+    from cachekit.teachers.checkpoint import checkpoint_digest
+
+    assert res == {"src": str(up), "path": str(imported), "weights_digest": checkpoint_digest(imported)}
     assert (imported / "model.safetensors").is_file() and (imported / "dataset_statistics.json").is_file()
     prints = {}
     for name, src, flags in (("cachekit", ours, []), ("upstream", up, extra), ("imported", imported, [])):
@@ -98,7 +101,7 @@ def test_upstream_cachekit_and_imported_builds_have_one_fingerprint(family, dirs
     assert acts["statistics"]["unnorm_key"] == "libero_10_no_noops" and acts["statistics"]["source"] == "dataset_statistics.json"
     assert acts["eps"] == 1e-8 and acts["zero"] == [False] * 4 + [True, False, False]
     assert m.provenance.teacher.config["upstream"]["layout"] in ("openvla-oft", "cogact")
-    res = json.loads(run_cli("verify", str(tmp_path / "upstream.zarr"), "--recompute", "1", "--teacher", str(up), *extra, "--json").stdout)
+    res = json.loads(run_cli("verify", str(tmp_path / "upstream.zarr"), "--recompute", "--shards", "1", "--teacher", str(up), *extra, "--json").stdout)
     assert res["ok"]
 
 
@@ -320,6 +323,26 @@ def test_checkpoint_statistics_normalize_with_upstreams_formula(dirs):
     assert norm(np.array([0.2000001, 0.75], np.float32)).tolist() == [1.0, 0.5]
     p = t.proprio_normalizer(np.array([0.5, -3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5], np.float32))
     assert p[0] == np.float32(2 * 1.5 / (2 + 1e-8) - 1) and p[1] == -1.0 and p[7] == 0.0  # min == max (0.5): zeroed
+
+
+def test_normalize_and_unnormalize_known_answers_with_upstreams_eps():
+    """Values worked by hand from upstream's rules: training normalizes with
+    ``clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` where ``mask`` (RLDS ``normalize_action_and_proprio``),
+    deployment un-normalizes with ``0.5 (n + 1) (q99 - q01 + 1e-8) + q01`` where ``mask``
+    (OpenVLA-OFT's ``_unnormalize_actions``)."""
+    from cachekit.teachers.base import ActionNormalizer
+
+    norm = ActionNormalizer(q01=(-0.5, 0.2, 0.0), q99=(1.5, 0.2, 1.0), mask=(True, True, False), eps=1e-8)
+    # 2 * 1.5 / 2 - 1 = 0.5; q01 == q99: x == q01 -> -1 and x > q01 -> +1 (the 1e-8 is the whole span); unmasked: raw
+    assert norm(np.array([1.0, 0.2, 0.7], np.float32)).tolist() == [0.5, -1.0, np.float32(0.7)]
+    assert norm(np.array([-1.0, 0.25, 0.7], np.float32)).tolist() == [-1.0, 1.0, np.float32(0.7)]  # clipped
+    # 0.5 * 1.5 * 2.00000001 - 0.5 = 1.0000000075; 0.5 * 1 * 1e-8 + 0.2 = 0.200000005; unmasked: as given
+    assert norm.inverse(np.array([0.5, 0.0, 0.3], np.float32)).tolist() == [1.0, np.float32(0.2), np.float32(0.3)]
+    # and on many values, upstream's formula in float64 (as upstream evaluates it: numpy arrays of the json lists)
+    n = np.random.default_rng(0).uniform(-1, 1, (64, 3)).astype(np.float32)
+    lo, hi = np.array([-0.5, 0.2, 0.0]), np.array([1.5, 0.2, 1.0])
+    want = np.where([True, True, False], 0.5 * (n + 1) * (hi - lo + 1e-8) + lo, n)
+    np.testing.assert_allclose(norm.inverse(n), want, rtol=0, atol=2e-7)
 
 
 def test_dataset_statistics_kind_is_recorded_honestly():
