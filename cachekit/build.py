@@ -29,6 +29,7 @@ from . import __version__
 from .dtypes import to_numpy
 from .errors import CachekitError, ConfigError, DatasetError, ResumeMismatchError, StorageError
 from .fingerprint import digest_json
+from .manifest import read_manifest
 from .schemas import ArraySpec, BuildConfig, DatasetProvenance, Manifest, Provenance
 from .source import PreparedRows, Source, collate_rows, open_source
 from .store import ObjectStore, format_bytes, free_bytes, is_url, open_store, storage_error
@@ -226,10 +227,7 @@ def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source
     store = ObjectStore(open_store(opts.out, read_only=True)) if os.path.exists(opts.out) or "://" in opts.out else None
     exists = store is not None and not store.is_empty()
     if exists and opts.resume:
-        from .reader import parse_manifest
-        from .store import read_root_attributes
-
-        old = parse_manifest(read_root_attributes(store, opts.out), opts.out)
+        old = read_manifest(store, opts.out)
         new = Manifest(format=old.format, format_version=old.format_version, status="building", rows=source.rows,
                        shard_rows=opts.shard_rows, arrays=arrays, provenance=provenance)
         differ = _diff_keys(_identity(new), _identity(old))

@@ -24,24 +24,15 @@ from typing import Any
 import numpy as np
 import xxhash
 import zarr
-from pydantic import ValidationError
-
 from . import dtypes
-from .errors import (
-    BackwardCompatibilityError,
-    CacheNotFoundError,
-    ChecksumError,
-    ForwardCompatibilityError,
-    IncompleteCacheError,
-    ManifestError,
-    UnknownArrayError,
-)
+from .errors import ChecksumError, IncompleteCacheError, UnknownArrayError
 from .fingerprint import row_digests, shard_fingerprint
-from .schemas import FORMAT_VERSION, MIN_FORMAT_VERSION, ArraySpec, Manifest
+from .manifest import parse_manifest, read_manifest
+from .schemas import ArraySpec
 from .shardio import ShardLayout, chunk_present, decode_chunk, fast_layout, parse_index
-from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, MANIFEST_KEY, ObjectStore, open_store, read_root_attributes, shard_key
+from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, ObjectStore, open_store, shard_key
 
-__all__ = ["CacheReader", "parse_manifest", "row_indices"]
+__all__ = ["CacheReader", "parse_manifest", "row_indices"]  # parse_manifest: cachekit.manifest's, kept here too
 
 
 def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", *, negative: bool = False) -> np.ndarray:
@@ -73,36 +64,6 @@ def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", 
     return np.where(flat < 0, flat + n, flat) if lo < 0 else flat
 
 
-def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
-    """Validate the root attributes' manifest: presence, format version, schema, self-digest."""
-    from .writer import manifest_digest
-
-    raw = attrs.get(MANIFEST_KEY)
-    if raw is None:
-        raise CacheNotFoundError(f"{location} is a Zarr group but not a cachekit cache (no '{MANIFEST_KEY}' manifest)")
-    version = raw.get("format_version") if isinstance(raw, dict) else None
-    if not isinstance(version, int):
-        raise ManifestError(f"{location}: manifest has no integer format_version")
-    if version > FORMAT_VERSION:
-        raise ForwardCompatibilityError(
-            f"{location} is cache format v{version}, newer than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): upgrade cachekit"
-        )
-    if version < MIN_FORMAT_VERSION:
-        raise BackwardCompatibilityError(
-            f"{location} is cache format v{version}, older than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): rebuild the cache"
-        )
-    try:
-        manifest = Manifest.model_validate(raw)
-    except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "manifest"
-        raise ManifestError(f"{location}: invalid manifest at {where}: {first['msg']} ({e.error_count()} problem(s))") from None
-    actual = manifest_digest(manifest)
-    if manifest.manifest_digest != actual:
-        raise ChecksumError(f"{location}: manifest does not match its digest", expected=manifest.manifest_digest, actual=actual)
-    return manifest
-
-
 class CacheReader:
     """A read-only view of one complete cache. See the module docstring."""
 
@@ -118,7 +79,7 @@ class CacheReader:
         self.verify = verify
         self._store = open_store(self.location, read_only=True, storage_options=storage_options)
         self.objects = ObjectStore(self._store)
-        self.manifest = parse_manifest(read_root_attributes(self.objects, self.location), self.location)
+        self.manifest = read_manifest(self.objects, self.location)
         if self.manifest.status != "complete" and not allow_incomplete:
             done = len([k for k in self.objects.list_prefix(JOURNAL_PREFIX) if k.endswith(".json")])
             raise IncompleteCacheError(

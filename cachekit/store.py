@@ -49,7 +49,6 @@ __all__ = [
     "is_temporary",
     "is_url",
     "iter_shards",
-    "read_root_attributes",
     "open_store",
     "shard_key",
     "storage_error",
@@ -59,7 +58,6 @@ __all__ = [
 
 CHECKSUM_ARRAY = "checksums/rows"
 JOURNAL_PREFIX = "_journal/"
-MANIFEST_KEY = "cachekit"
 _PROTO = default_buffer_prototype()
 #: zarr's LocalStore writes ``path.with_suffix(".<uuid4 hex>.partial")`` and renames it into place;
 #: one left behind is a torn write, never content.
@@ -273,27 +271,6 @@ class ObjectStore:
         """A JSON object, or None when absent."""
         raw = self.get(key)
         return None if raw is None else json.loads(raw)
-
-
-def read_root_attributes(objects: ObjectStore, location: str) -> dict[str, Any]:
-    """The root group's attributes; CacheNotFoundError when there is no Zarr v3 group."""
-    try:
-        meta = objects.get("zarr.json")
-    except CacheNotFoundError:  # a server saying which cache it does not have says it best
-        raise
-    except (FileNotFoundError, NotADirectoryError):
-        meta = None
-    if meta is None:
-        raise CacheNotFoundError(f"no cache at {location}: no zarr.json (not a Zarr v3 group)")
-    try:
-        doc = json.loads(meta)
-    except ValueError as e:  # a stored object that does not parse is damage, like a digest mismatch
-        from .errors import ChecksumError
-
-        raise ChecksumError(f"{location}/zarr.json is not valid JSON ({e})") from None
-    if doc.get("node_type") != "group" or doc.get("zarr_format") != 3:
-        raise CacheNotFoundError(f"no cache at {location}: zarr.json is not a Zarr v3 group")
-    return doc.get("attributes") or {}
 
 
 def expected_keys(manifest: Any) -> set[str]:

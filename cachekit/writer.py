@@ -18,7 +18,6 @@ committed; until then every reader refuses the cache as incomplete.
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 from collections.abc import Mapping, Sequence
@@ -35,26 +34,25 @@ from .fingerprint import (
     array_fingerprint,
     cache_fingerprint,
     combine_hex,
-    digest_json,
     row_digests,
     shard_fingerprint,
 )
+from .manifest import manifest_digest, read_manifest, write_manifest
 from .schemas import FORMAT_NAME, FORMAT_VERSION, ArraySpec, Manifest, Provenance, ShardRecord
 from .store import (
     CHECKSUM_ARRAY,
     JOURNAL_PREFIX,
-    MANIFEST_KEY,
     ObjectStore,
     create_content_array,
     is_temporary,
     iter_shards,
     open_store,
-    read_root_attributes,
     shard_key,
     storage_error,
 )
 
-__all__ = ["CacheWriter", "remove_leftovers", "row_bytes", "write_manifest"]
+# write_manifest and manifest_digest are cachekit.manifest's, kept importable from here
+__all__ = ["CacheWriter", "manifest_digest", "remove_leftovers", "row_bytes", "write_manifest"]
 
 
 def _journal_key(shard: int) -> str:
@@ -65,19 +63,6 @@ def row_bytes(arrays: Sequence[ArraySpec]) -> int:
     """Logical bytes of one row of every array of a cache, its row digests included."""
     n = sum(int(np.prod(a.row_shape, dtype=np.int64)) * dtypes.numpy_dtype(a.dtype).itemsize for a in arrays)
     return n + 8 * len(arrays)
-
-
-def manifest_digest(manifest: Manifest) -> str:
-    """xxh3-128 of the manifest's canonical JSON, ``manifest_digest`` itself left out."""
-    return digest_json(manifest.model_dump(mode="json", exclude={"manifest_digest"}))
-
-
-def write_manifest(objects: ObjectStore, manifest: Manifest) -> Manifest:
-    """Seal ``manifest`` with its digest and write it as the root group's zarr.json (atomic)."""
-    sealed = manifest.model_copy(update={"manifest_digest": manifest_digest(manifest)})
-    doc = {"zarr_format": 3, "node_type": "group", "attributes": {MANIFEST_KEY: sealed.model_dump(mode="json")}}
-    objects.set("zarr.json", json.dumps(doc, indent=1).encode())
-    return sealed
 
 
 _EXPONENT = {"bfloat16": (np.uint16, 0x7F80), "float16": (np.uint16, 0x7C00), "float32": (np.uint32, 0x7F800000),
@@ -200,11 +185,9 @@ class CacheWriter:
         the build died; it is rewritten whole, and an all-zero rewrite stores no object that would
         replace the stale one).
         """
-        from .reader import parse_manifest  # the reader owns version checks
-
         store = open_store(str(location), read_only=False, storage_options=storage_options)
         objects = ObjectStore(store)
-        manifest = parse_manifest(read_root_attributes(objects, str(location)), str(location))
+        manifest = read_manifest(objects, str(location))
         if manifest.status == "complete":
             raise CacheExistsError(f"cache {location} is already complete; nothing to resume")
         if repair:
