@@ -2,8 +2,11 @@
 
 ``cachekit build`` runs a dense teacher once over a LeRobot dataset into a chunked Zarr v3 cache;
 :class:`CacheReader` reads it back verified; ``cachekit verify`` / ``diff`` check integrity and
-reproducibility. See README.md and docs/.
+reproducibility; :class:`CacheDataset` and :class:`CacheLoader` feed a trainer. See README.md and
+docs/.
 """
+
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
@@ -12,4 +15,22 @@ from .errors import CachekitError  # noqa: E402
 from .reader import CacheReader  # noqa: E402
 from .writer import CacheWriter  # noqa: E402
 
-__all__ = ["CacheReader", "CacheWriter", "CachekitError", "__version__"]
+if TYPE_CHECKING:
+    from .dataset import CacheDataset
+    from .loader import CacheLoader
+
+__all__ = ["CacheDataset", "CacheLoader", "CacheReader", "CacheWriter", "CachekitError", "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    """``CacheDataset`` and ``CacheLoader`` on first use: they import torch, which ``import cachekit``
+    (the CLI, the server) does not pay for."""
+    if name == "CacheDataset":
+        from .dataset import CacheDataset
+
+        return CacheDataset
+    if name == "CacheLoader":
+        from .loader import CacheLoader
+
+        return CacheLoader
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,6 +1,6 @@
 """A torch Dataset over a cache: selected arrays, batched reads, shuffled epochs, exact resume.
 
-    from cachekit.dataset import CacheDataset, CacheLoader
+    from cachekit import CacheDataset, CacheLoader
 
     ds = CacheDataset("cache.zarr", arrays=["inputs/", "targets/"])     # SFT; KD adds "teacher/hidden"
     ds = CacheDataset("s3://bucket/cache.zarr", storage_options={"endpoint_url": url})
@@ -37,16 +37,19 @@ pass cut short leaves nothing that a later pass could use. With any other sample
 read on its own, each chunk it touches decoded once. ``stats`` counts bytes decoded and delivered
 (:class:`ReadStats`; read amplification = decoded / delivered).
 
-Loading. :class:`CacheLoader` (``cachekit/loader.py``, importable from here too) is the DataLoader
-that sets the sampler up, moves batches through reused shared-memory slots and keeps its workers
-from epoch to epoch.
+Loading. :class:`~cachekit.loader.CacheLoader` (``cachekit/loader.py``) is the DataLoader that sets
+the sampler up, moves batches through reused shared-memory slots and keeps its workers from epoch
+to epoch. It builds on this module; this module does not know it (``from cachekit.dataset import
+CacheLoader`` still works, with a DeprecationWarning: import it from ``cachekit``).
 """
 
 from __future__ import annotations
 
 import copy
+import importlib
 import math
 import os
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -57,11 +60,11 @@ import xxhash
 from torch.utils.data import Dataset, default_collate, get_worker_info
 
 from . import dtypes
-from .errors import CachekitError, ChecksumError, ConfigError, UnknownArrayError
+from .errors import ChecksumError, ConfigError, UnknownArrayError
 from .reader import CacheReader, row_indices
 from .sampler import TAG_SUBSET, PlannedBatch, SamplingLayout, permutation
 
-__all__ = ["CacheDataset", "CacheLoader", "ReadStats", "RowBatch", "collate"]
+__all__ = ["CacheDataset", "ReadStats", "RowBatch", "collate"]
 
 _ROLES = ("inputs", "targets", "teacher", "index")
 
@@ -111,26 +114,12 @@ class RowBatch(Sequence[dict[str, torch.Tensor]]):
         return {k: v[i] for k, v in self.collated.items()}
 
 
-@dataclass
-class _Delivery:
-    """What a worker returns through the DataLoader: a filled slot (or tensors) and its ReadStats, or
-    the cachekit error its read raised (pickled whole: torch would re-raise only its message)."""
-
-    worker: int
-    slot: int | None
-    n: int
-    tensors: dict[str, torch.Tensor] | None
-    stats: ReadStats
-    error: CachekitError | None = None
-
-
 def collate(batch: Any) -> Any:
     """``DataLoader`` collate for :class:`CacheDataset`: a :class:`RowBatch` passes through as its
-    collated dict (no copy); anything else goes to torch's ``default_collate``."""
+    collated dict (no copy); anything else goes to torch's ``default_collate``. (:class:`CacheLoader`
+    uses it too, through its own collate that also passes its workers' deliveries through.)"""
     if isinstance(batch, RowBatch):
         return batch.collated
-    if isinstance(batch, _Delivery):
-        return batch
     return default_collate(batch)
 
 
@@ -387,10 +376,11 @@ def _gather(dst: np.ndarray, sel: np.ndarray, src: np.ndarray, local: np.ndarray
 
 
 def __getattr__(name: str) -> Any:
-    """``CacheLoader`` lives in :mod:`cachekit.loader` (which imports this module); it is re-exported
-    here lazily, so ``from cachekit.dataset import CacheLoader`` keeps working."""
+    """The old import path ``from cachekit.dataset import CacheLoader``, kept working: the loader
+    lives in :mod:`cachekit.loader` (which builds on this module), so it is looked up by name, on
+    first use, and never imported by this module's code."""
     if name == "CacheLoader":
-        from .loader import CacheLoader
-
-        return CacheLoader
+        warnings.warn("import CacheLoader from cachekit (or cachekit.loader), not cachekit.dataset",
+                      DeprecationWarning, stacklevel=2)
+        return importlib.import_module("cachekit.loader").CacheLoader
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

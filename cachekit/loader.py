@@ -1,5 +1,7 @@
 """``CacheLoader``: the DataLoader for a :class:`~cachekit.dataset.CacheDataset`.
 
+    from cachekit import CacheDataset, CacheLoader
+
     loader = CacheLoader(ds, batch_size=32, seed=0, num_workers=4)       # rank/world from torch.distributed
 
 It builds the :class:`~cachekit.sampler.CacheSampler` (shuffle, ranks, workers, exact resume) and
@@ -21,7 +23,7 @@ readers, keep-alive connections, receive buffers and slots. New processes would 
 each epoch, in memory the kernel must first zero: over HTTP that doubled the workers' CPU per byte
 (docs/performance.md, "Remote client").
 
-Errors. With cachekit's :func:`~cachekit.dataset.collate` (the default), a cachekit error in a
+Errors. With cachekit's collate (the default, or :func:`~cachekit.dataset.collate`), a cachekit error in a
 worker (a damaged shard's :class:`~cachekit.errors.ChecksumError`, a server that went away) reaches
 the trainer as itself, with its attributes (``shard``, ``row``, ...) and its one-line message;
 torch would re-raise a new exception of the same type from the worker's traceback text (which is
@@ -37,12 +39,14 @@ import os
 import time
 import warnings
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
-from .dataset import CacheDataset, ReadStats, _Delivery, collate
+from .dataset import CacheDataset, ReadStats
+from .dataset import collate as dataset_collate
 from .errors import CachekitError
 from .sampler import CacheSampler
 from .workers import WorkerInit
@@ -54,6 +58,27 @@ __all__ = ["CacheLoader"]
 # that the trainer has dropped every tensor of a lent slot. Private in torch; without it slots are
 # copied out instead of lent.
 _storage_refs = getattr(torch._C, "_storage_Use_Count", None)
+
+
+@dataclass
+class _Delivery:
+    """What a worker returns through the DataLoader: a filled slot (or tensors) and its ReadStats, or
+    the cachekit error its read raised (pickled whole: torch would re-raise only its message)."""
+
+    worker: int
+    slot: int | None
+    n: int
+    tensors: dict[str, torch.Tensor] | None
+    stats: ReadStats
+    error: CachekitError | None = None
+
+
+def _collate(batch: Any) -> Any:
+    """The loader's collate: a worker's :class:`_Delivery` passes through (the main process unpacks
+    it); anything else as :func:`cachekit.dataset.collate`."""
+    if isinstance(batch, _Delivery):
+        return batch
+    return dataset_collate(batch)
 
 
 class _Slots:
@@ -196,7 +221,7 @@ class _LoaderView(Dataset[dict[str, torch.Tensor]]):
 
 class CacheLoader(DataLoader):
     """A torch ``DataLoader`` over a :class:`CacheDataset` with :class:`~cachekit.sampler.CacheSampler`,
-    :func:`collate`, reused shared-memory batch slots, and exact mid-epoch resume.
+    cachekit's collate, reused shared-memory batch slots, and exact mid-epoch resume.
 
     ``state_dict()`` records the batches delivered so far in the current epoch; a loader built the
     same way (same cache, arguments and world size, in any process) and given ``load_state_dict``
@@ -217,19 +242,20 @@ class CacheLoader(DataLoader):
         sampler = CacheSampler(dataset, batch_size, seed=seed, shuffle=shuffle, window_shards=window_shards,
                                num_workers=num_workers, world_size=world_size, rank=rank, drop_last=drop_last,
                                drop_last_batch=drop_last_batch)
-        self._use_slots = num_workers > 0 and kwargs.get("collate_fn") in (None, collate) and slots != 0
+        if kwargs.get("collate_fn") in (None, dataset_collate, _collate):
+            kwargs["collate_fn"] = _collate  # cachekit's collate, and the worker side's deliveries
+        self._use_slots = num_workers > 0 and kwargs["collate_fn"] is _collate and slots != 0
         self._pin = bool(kwargs.pop("pin_memory", False)) if self._use_slots else False
         if self._pin and not torch.accelerator.is_available():  # as torch's DataLoader: warn, do not pin
             warnings.warn("pin_memory=True, but no accelerator is available: batches are not pinned", stacklevel=2)
             self._pin = False
         self._n_slots = slots or (kwargs.get("prefetch_factor") or 2) + 3
-        kwargs.setdefault("collate_fn", collate)
         kwargs.setdefault("persistent_workers", num_workers > 0)
         if num_workers > 0:  # workers exit when this process dies, even by SIGKILL (cachekit.workers); a
             # polling watch, not the kernel's parent-death signal: any thread may start persistent workers
             kwargs["worker_init_fn"] = WorkerInit(kwargs.get("worker_init_fn"), kernel=False)
         super().__init__(_LoaderView(dataset), batch_sampler=sampler, num_workers=num_workers, **kwargs)
-        self.dataset.deliver_errors = self.collate_fn is collate  # type: ignore[attr-defined]
+        self.dataset.deliver_errors = self.collate_fn is _collate  # type: ignore[attr-defined]
         self._slots: _Slots | None = None  # kept from pass to pass with persistent workers
         self.cache_dataset = dataset
         self._delivered = 0

@@ -21,7 +21,7 @@ import torch
 import torch.distributed as dist
 import xxhash
 
-from cachekit.dataset import CacheDataset, CacheLoader
+from cachekit import CacheDataset, CacheLoader
 
 SEED, BATCH, WORKERS = 11, 8, 2
 

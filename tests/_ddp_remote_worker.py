@@ -15,7 +15,7 @@ import sys
 import torch.distributed as dist
 from _ddp_dataset_worker import BATCH, SEED, WORKERS, batch_record  # its sibling script (tests/ is sys.path[0])
 
-from cachekit.dataset import CacheDataset, CacheLoader
+from cachekit import CacheDataset, CacheLoader
 
 
 def main() -> None:

@@ -18,7 +18,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from cachekit.dataset import CacheDataset, CacheLoader, RowBatch, collate
+from cachekit import CacheDataset, CacheLoader
+from cachekit.dataset import RowBatch, collate
 from cachekit.errors import ChecksumError, ConfigError, ResumeMismatchError, UnknownArrayError
 from cachekit.sampler import CacheSampler, plan_epoch, shuffle_quality
 

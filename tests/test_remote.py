@@ -34,7 +34,7 @@ import xxhash
 import zarr
 from zarr.abc.store import OffsetByteRequest, RangeByteRequest, SuffixByteRequest
 
-from cachekit.dataset import CacheDataset, CacheLoader
+from cachekit import CacheDataset, CacheLoader
 from cachekit.diskcache import DiskCache
 from cachekit.errors import CacheNotFoundError, ChecksumError, ConfigError, IncompleteCacheError, RemoteError
 from cachekit.reader import CacheReader

@@ -104,7 +104,7 @@ def clients(url: str, path: str, a: argparse.Namespace) -> dict[str, Callable[[]
     import httpx
     from zarr.storage import FsspecStore
 
-    from cachekit.dataset import CacheDataset, CacheLoader
+    from cachekit import CacheDataset, CacheLoader
     from cachekit.reader import CacheReader
     from cachekit.store import ObjectStore, shard_key
 

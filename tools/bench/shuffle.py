@@ -92,7 +92,7 @@ def _nothing() -> None:
 def ck_maker(path: str, a: argparse.Namespace) -> Maker:
     import torch
 
-    from cachekit.dataset import CacheDataset, CacheLoader
+    from cachekit import CacheDataset, CacheLoader
 
     ds = CacheDataset(path)
     # New workers every epoch, as for the peers: each epoch's time and CPU include worker start-up
@@ -115,7 +115,7 @@ def ck_maker(path: str, a: argparse.Namespace) -> Maker:
 
 def ck_amplification(path: str, a: argparse.Namespace) -> tuple[float, int, int]:
     """One epoch, counted inside the workers: (read amplification, peak window bytes of one worker, bytes decoded)."""
-    from cachekit.dataset import CacheDataset, CacheLoader
+    from cachekit import CacheDataset, CacheLoader
 
     loader = CacheLoader(CacheDataset(path), a.batch_size, seed=a.seed, window_shards=a.window_shards, num_workers=a.workers)
     for _ in loader:
