@@ -119,7 +119,7 @@ def measure(model: Any, *, batch: int = 1, device: str = "cpu", passes: int = 10
     """
     import torch
 
-    from ..teachers.checkpoint import load_checkpoint
+    from ..teachers.families import load_checkpoint
 
     for name, value, least in (("--batch", batch, 1), ("--passes", passes, 1), ("--repeats", repeats, 1), ("--warmup", warmup, 0)):
         if int(value) != value or value < least:
@@ -165,7 +165,7 @@ def bench_latency(model: str, *, teacher: str | None = None, batch: int = 1, dev
                   repeats: int = 5, warmup: int = 10, threads: int | None = None) -> LatencyReport:
     """Measure ``model`` and, when given, ``teacher``, one after the other with the same settings (on the CPU each
     in its own process, so that their memory growths do not overlap)."""
-    from ..teachers.checkpoint import load_checkpoint
+    from ..teachers.families import load_checkpoint
 
     kw = dict(batch=batch, device=device, passes=passes, repeats=repeats, warmup=warmup, threads=threads)
     if teacher is not None:  # configs only (no weights): refuse a mismatch before measuring anything

@@ -198,7 +198,7 @@ def load_policy(model: str, *, stats: str | None = None, execute: int | None = N
     if model == EXPERT:
         return ExpertPolicy()
     from ..teachers import PrismaticTeacher
-    from ..teachers.checkpoint import load_checkpoint
+    from ..teachers.families import load_checkpoint
 
     if not Path(model).is_dir():
         raise TeacherError(f"--model {model!r}: not a model directory (or 'expert' for the scripted expert)")

@@ -7,12 +7,14 @@ from pathlib import Path
 from ..errors import TeacherError
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
 from .cogact import CogactTeacher
+from .checkpoint import save_teacher
+from .families import FAMILIES, load_checkpoint
 from .oft import OftTeacher
-from .prismatic import PrismaticTeacher, load_checkpoint, save_teacher
+from .prismatic import PrismaticTeacher
 from .synthetic import SyntheticTeacher
 
-__all__ = ["TEACHERS", "ActionNormalizer", "CogactTeacher", "OftTeacher", "PrismaticTeacher", "SourceRow", "Teacher",
-           "TeacherSpec", "load_teacher", "save_teacher"]
+__all__ = ["FAMILIES", "TEACHERS", "ActionNormalizer", "CogactTeacher", "OftTeacher", "PrismaticTeacher", "SourceRow", "Teacher",
+           "TeacherSpec", "load_checkpoint", "load_teacher", "save_teacher"]
 
 #: Built-in teacher names -> constructors. ``tiny-*``: seeded random transformer teachers that run on a
 #: CPU in seconds; ``toy-*``: the same with a 6-block backbone (the demo's teachers, once trained on the toy

@@ -3,9 +3,9 @@
 A checkpoint directory holds ``config.json`` (the family's config model as JSON, with
 ``cachekit_family`` naming the adapter), ``model.safetensors`` (the whole policy's state dict) and the
 tokenizer files (``tokenizer.json``, ``tokenizer_config.json``). :func:`save_teacher` writes
-``config.json`` last, so a directory with a config is complete; :func:`load_checkpoint` reports
-every defect as one line and checks the weights' names and shapes against the config from the
-safetensors header alone (the weights themselves load on first use). The weights digest is
+``config.json`` last, so a directory with a config is complete. Loading one needs to know the
+families (:func:`cachekit.teachers.families.load_checkpoint`); this module knows files only, so the
+family modules can use it. The weights digest is
 xxh3-128 over the safetensors bytes, streamed; a preset's digest is that of the bytes
 :func:`save_teacher` would write, so a preset and its saved checkpoint share it.
 """
@@ -18,9 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import torch
 import xxhash
-from pydantic import ValidationError
 from torch import nn
 
 from ..errors import TeacherError
@@ -29,7 +27,7 @@ if TYPE_CHECKING:
     from .prismatic import PrismaticTeacher
 
 __all__ = ["ADAPTER_CONFIG", "ADAPTER_WEIGHTS", "CONFIG_FILE", "WEIGHTS_FILE", "apply_adapter", "checkpoint_digest", "file_digest",
-           "load_checkpoint", "save_teacher", "state_dict_bytes"]
+           "save_teacher", "state_dict_bytes"]
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -106,58 +104,3 @@ def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite:
     teacher.tokenizer.save_pretrained(str(d))
     _atomic_write(d / CONFIG_FILE, json.dumps(teacher.config.model_dump(mode="json"), indent=2).encode())
     return d
-
-
-def load_checkpoint(directory: str | Path, *, device: str | torch.device | None = None) -> PrismaticTeacher:
-    """The teacher saved in ``directory``; every defect is a one-line :class:`TeacherError`. Weights load lazily."""
-    from .prismatic import FAMILIES  # here, not at the top: prismatic imports this module
-
-    d = Path(directory)
-    if not (d / CONFIG_FILE).is_file():
-        raise TeacherError(f"teacher directory {d} is not a checkpoint: no {CONFIG_FILE}")
-    try:
-        raw = json.loads((d / CONFIG_FILE).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not readable JSON ({e})") from None
-    family = raw.get("cachekit_family") if isinstance(raw, dict) else None
-    if family is None:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} has no 'cachekit_family' (not a cachekit teacher checkpoint)")
-    if family not in FAMILIES:
-        raise TeacherError(f"teacher checkpoint {d}: unknown family {family!r} (known: {', '.join(sorted(FAMILIES))})")
-    cls = FAMILIES[family]
-    missing = [f for f in (WEIGHTS_FILE, "tokenizer.json") if not (d / f).is_file()]
-    if missing:
-        raise TeacherError(f"teacher checkpoint {d}: missing {', '.join(missing)}")
-    try:
-        config = cls.config_cls.model_validate(raw)
-    except ValidationError as e:
-        why = "; ".join(f"{'.'.join(map(str, err['loc'])) or 'config'}: {err['msg']}" for err in e.errors())
-        raise TeacherError(f"teacher checkpoint {d}: invalid {CONFIG_FILE}: {why}") from None
-    from transformers import PreTrainedTokenizerFast
-
-    try:
-        tokenizer = PreTrainedTokenizerFast.from_pretrained(str(d))
-    except (OSError, ValueError, TypeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: cannot load the tokenizer ({e})") from None
-    teacher = cls(config, name=str(d), tokenizer=tokenizer, checkpoint=d, device=device)
-    _check_weights(teacher, d / WEIGHTS_FILE)
-    return teacher
-
-
-def _check_weights(teacher: PrismaticTeacher, path: Path) -> None:
-    """Names and shapes in the safetensors header against the config's model (header only; weights load later)."""
-    from safetensors import SafetensorError, safe_open
-
-    expected = {k: tuple(v.shape) for k, v in teacher.build_model("meta").state_dict().items()}
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
-    except (SafetensorError, OSError) as e:
-        raise TeacherError(f"teacher checkpoint {path.parent}: {WEIGHTS_FILE} is not a readable safetensors file ({e})") from None
-    missing = sorted(set(expected) - set(found))
-    extra = sorted(set(found) - set(expected))
-    wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
-    if missing or extra or wrong:
-        parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("missing", missing), ("unexpected", extra), ("mis-shaped", wrong)) if v]
-        raise TeacherError(f"teacher checkpoint {path.parent}: weights do not fit its {CONFIG_FILE}: {', '.join(parts)}")
-

@@ -12,9 +12,9 @@ This module holds those parts and everything the two families share around them:
 - ``collate``: each camera -> ``(B, 3 * towers, S, S)`` float, normalized with each tower's mean/std
   (the 6-channel ``pixel_values`` layout of OpenVLA's HF port);
 - weights: seeded random init for presets, lazy load on first use; checkpoints are HF-style
-  directories (``config.json`` + ``model.safetensors`` + tokenizer files) written and read by
-  :mod:`cachekit.teachers.checkpoint` (re-exported here); the weights digest is xxh3-128 over the
-  safetensors bytes.
+  directories (``config.json`` + ``model.safetensors`` + tokenizer files) written by
+  :mod:`cachekit.teachers.checkpoint` and read by :mod:`cachekit.teachers.families`; the weights
+  digest is xxh3-128 over the safetensors bytes.
 
 Attention goes through an explicit 4-D additive mask (:func:`attention_bias`): transformers 5.5
 returns a 4-D mask unchanged from ``create_causal_mask``, so one code path gives OFT's
@@ -44,23 +44,21 @@ from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..toy import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
-from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, apply_adapter, checkpoint_digest, file_digest, load_checkpoint, save_teacher, state_dict_bytes
+from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, apply_adapter, checkpoint_digest, file_digest, save_teacher, state_dict_bytes
 from .statistics import CheckpointStatistics
 from .synthetic import prompt_for
 from .widths import LayerWidth, check_widths, shrink_blocks
 
-__all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FAMILIES", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
+__all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
            "LayerWidth", "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
            "SPACE_TOKEN", "TINY_LLM", "TOY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
-           "dinosiglip_towers", "file_digest", "load_checkpoint", "save_teacher", "state_dict_bytes"]
+           "dinosiglip_towers", "file_digest", "save_teacher", "state_dict_bytes"]
 
 #: SentencePiece's lone-space piece (id 29871 in Llama-2): OpenVLA appends it after "Out:".
 SPACE_TOKEN = "\u2581"
 DINO_MEAN, DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 SIGLIP_MEAN, SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
 _FRAME_CODEC = CodecSpec(name="blosc-lz4", level=5, shuffle="none")
-#: Family name (``config.json``'s ``cachekit_family``) -> teacher class; filled by subclasses.
-FAMILIES: dict[str, type[PrismaticTeacher]] = {}
 #: Words of the presets' offline tokenizer: the prompt template, the toy tasks, common LIBERO words.
 TINY_WORDS = tuple(dict.fromkeys(
     "In : What action should the robot take to ? Out <act>".split() + " ".join(TASKS).split()
@@ -380,11 +378,6 @@ class PrismaticTeacher(Teacher):
     suffix_description: ClassVar[str]
     #: Named presets of the family -> (config, may be materialized with random weights).
     presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {}
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if "family" in cls.__dict__:
-            FAMILIES[cls.family] = cls
 
     def __init__(self, config: PrismaticConfig, *, name: str, tokenizer: Any, checkpoint: str | Path | None = None,
                  device: str | torch.device | None = None, materialize: bool = True):
