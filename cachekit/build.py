@@ -12,6 +12,7 @@ Run under ``torchrun --nproc-per-node N -m cachekit build ...`` to split the sha
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import time
@@ -26,6 +27,7 @@ import xxhash
 from tqdm import tqdm
 
 from . import __version__
+from .determinism import deterministic
 from .dtypes import to_numpy
 from .errors import CachekitError, ConfigError, DatasetError, ResumeMismatchError, StorageError
 from .fingerprint import digest_json
@@ -105,22 +107,6 @@ def _software() -> dict[str, str]:
     return out
 
 
-def _deterministic() -> dict[str, Any]:
-    """Force the settings that make a teacher pass reproducible, and say which were set."""
-    torch.manual_seed(0)
-    # One intra-op thread: on the CPU a matmul's reduction order follows the thread count, so a
-    # build under torchrun (OMP_NUM_THREADS=1) differed in the last bit from one with 2 threads.
-    torch.set_num_threads(1)
-    torch.use_deterministic_algorithms(True, warn_only=False)
-    torch.backends.cudnn.benchmark = False
-    torch.backends.cudnn.deterministic = True
-    torch.backends.cuda.matmul.allow_tf32 = False
-    torch.backends.cudnn.allow_tf32 = False
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    return {"torch_seed": 0, "deterministic_algorithms": True, "cudnn_benchmark": False, "tf32": False,
-            "cpu_threads": 1, "eval_mode": True, "batches_aligned_to_shards": True}
-
-
 def _identity(m: Manifest) -> dict[str, Any]:
     """What must match for ``--resume`` to continue a build (everything that decides content)."""
     p = m.provenance
@@ -167,7 +153,8 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     what was committed stays, and ``--resume`` continues once the cause is fixed.
     """
     try:
-        return _build(opts, log)
+        with contextlib.ExitStack() as scope:  # the determinism settings end with the build
+            return _build(opts, log, scope)
     except CachekitError:
         raise
     except OSError as e:
@@ -176,7 +163,7 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
         raise storage_error(e, opts.out) from e
 
 
-def _build(opts: BuildOptions, log: Callable[[str], None]) -> Manifest | None:
+def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.ExitStack) -> Manifest | None:
     rank, world, barrier = _dist()
     if opts.batch_size <= 0:
         raise ConfigError(f"--batch-size must be positive, got {opts.batch_size}")
@@ -188,7 +175,7 @@ def _build(opts: BuildOptions, log: Callable[[str], None]) -> Manifest | None:
     teacher.bind(source.role_stats())
     teacher.check_tasks(source.tasks)
     arrays = resolve_arrays(teacher, opts.shard_rows, opts.chunk_rows)
-    determinism = _deterministic()
+    determinism = scope.enter_context(deterministic())  # from here to the end of the build (see cachekit.determinism)
     provenance = Provenance(
         dataset=DatasetProvenance(repo_id=source.repo_id, root=source.root, revision=source.revision,
                                   codebase_version=str(source.info.get("codebase_version")), fps=source.fps, episodes=source.episodes,

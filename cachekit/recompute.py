@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .determinism import deterministic
 from .dtypes import numpy_dtype, to_numpy
 from .errors import TeacherError
 from .reader import CacheReader
@@ -95,8 +96,6 @@ def recompute(location: str, teacher: str, *, shards: int | None = None, seed: i
     """Rerun ``teacher`` on ``shards`` sampled shards (None: all) of the cache and compare its outputs.
 
     ``teacher_options`` go to :func:`~cachekit.teachers.load_teacher` (``tokenizer``, ``ema``, ``unnorm_key``)."""
-    from .build import _deterministic
-
     reader = CacheReader(location)
     model = load_teacher(teacher, **(teacher_options or {}))
     mine, theirs = model.provenance(), reader.manifest.provenance.teacher
@@ -104,27 +103,27 @@ def recompute(location: str, teacher: str, *, shards: int | None = None, seed: i
     if mismatch and not force:
         raise TeacherError(f"teacher {teacher} is not the teacher of {location}: its {', '.join(mismatch)} differ "
                            f"(cache: {theirs.name}, weights {theirs.weights_digest[:16]}); pass --force to compare anyway")
-    _deterministic()
-    targets = [n for n in reader.array_names if n.startswith("teacher/")]
-    inputs = [n for n in reader.array_names if n.startswith("inputs/")]
-    batch_size = reader.manifest.provenance.build.batch_size
-    picked = _pick_shards(reader.num_shards, shards, seed)
-    acc = {n: ArrayResult(n, 0, 0, 0, 0.0) for n in targets}
-    for s in picked:
-        start, stop = reader.shard_range(s)
-        cached_in = reader.read_shard(s, inputs)
-        cached_out = reader.read_shard(s, targets)
-        for b in range(0, stop - start, batch_size):
-            sl = slice(b, min(b + batch_size, stop - start))
-            out = model.forward({k: torch.from_numpy(np.ascontiguousarray(v[sl])) for k, v in cached_in.items()})
-            for n in targets:
-                got, want = to_numpy(out[n]), cached_out[n][sl]
-                if got.shape != want.shape or got.dtype != want.dtype:
-                    raise TeacherError(f"teacher {teacher} returns {n} as {got.shape} {got.dtype}, the cache holds {want.shape} {want.dtype}")
-                d = ulps(got, want)
-                r = acc[n]
-                r.elements += d.size
-                r.differing += int(np.count_nonzero(d))
-                r.max_ulps = max(r.max_ulps, int(d.max(initial=0)))
-                r.max_abs_diff = max(r.max_abs_diff, float(np.max(np.abs(got.astype(np.float64) - want.astype(np.float64)), initial=0.0)))
+    with deterministic():  # the build's settings for this comparison only: the caller's come back after it
+        targets = [n for n in reader.array_names if n.startswith("teacher/")]
+        inputs = [n for n in reader.array_names if n.startswith("inputs/")]
+        batch_size = reader.manifest.provenance.build.batch_size
+        picked = _pick_shards(reader.num_shards, shards, seed)
+        acc = {n: ArrayResult(n, 0, 0, 0, 0.0) for n in targets}
+        for s in picked:
+            start, stop = reader.shard_range(s)
+            cached_in = reader.read_shard(s, inputs)
+            cached_out = reader.read_shard(s, targets)
+            for b in range(0, stop - start, batch_size):
+                sl = slice(b, min(b + batch_size, stop - start))
+                out = model.forward({k: torch.from_numpy(np.ascontiguousarray(v[sl])) for k, v in cached_in.items()})
+                for n in targets:
+                    got, want = to_numpy(out[n]), cached_out[n][sl]
+                    if got.shape != want.shape or got.dtype != want.dtype:
+                        raise TeacherError(f"teacher {teacher} returns {n} as {got.shape} {got.dtype}, the cache holds {want.shape} {want.dtype}")
+                    d = ulps(got, want)
+                    r = acc[n]
+                    r.elements += d.size
+                    r.differing += int(np.count_nonzero(d))
+                    r.max_ulps = max(r.max_ulps, int(d.max(initial=0)))
+                    r.max_abs_diff = max(r.max_abs_diff, float(np.max(np.abs(got.astype(np.float64) - want.astype(np.float64)), initial=0.0)))
     return RecomputeReport(location, teacher, picked, tolerance_ulps, list(acc.values()), forced=bool(mismatch))

@@ -100,34 +100,34 @@ def forward_only(cache: str, teacher_dir: str, out: str) -> int:
     """Internal step 6c: load the teacher, rerun it on the cache's inputs in the build's batches; timings to ``out``."""
     import resource
 
-    from cachekit.build import _deterministic
+    from cachekit.determinism import deterministic
     from cachekit.reader import CacheReader
     from cachekit.teachers import load_teacher
 
-    _deterministic()
-    reader = CacheReader(cache)
-    bs = reader.manifest.provenance.build.batch_size
-    t0 = time.perf_counter()
-    teacher = load_teacher(teacher_dir)
-    _ = teacher.model
-    load = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    names = [n for n in reader.array_names if n.startswith("inputs/")]
-    sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
-    fwd, rows, first = 0.0, 0, None
-    for s in range(reader.num_shards):
-        lo, hi = s * reader.manifest.shard_rows, min((s + 1) * reader.manifest.shard_rows, reader.rows)
-        data = reader.read_rows(lo, hi, names)
-        for b in range(0, hi - lo, bs):
-            batch = {k: torch.from_numpy(v[b:b + bs]) for k, v in data.items()}
-            sync()
-            t = time.perf_counter()
-            teacher.forward(batch)
-            sync()
-            dt = time.perf_counter() - t
-            first = dt if first is None else first
-            fwd += dt
-            rows += len(next(iter(batch.values())))
+    with deterministic():  # the build's settings, as recompute runs under them
+        reader = CacheReader(cache)
+        bs = reader.manifest.provenance.build.batch_size
+        t0 = time.perf_counter()
+        teacher = load_teacher(teacher_dir)
+        _ = teacher.model
+        load = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        names = [n for n in reader.array_names if n.startswith("inputs/")]
+        sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
+        fwd, rows, first = 0.0, 0, None
+        for s in range(reader.num_shards):
+            lo, hi = s * reader.manifest.shard_rows, min((s + 1) * reader.manifest.shard_rows, reader.rows)
+            data = reader.read_rows(lo, hi, names)
+            for b in range(0, hi - lo, bs):
+                batch = {k: torch.from_numpy(v[b:b + bs]) for k, v in data.items()}
+                sync()
+                t = time.perf_counter()
+                teacher.forward(batch)
+                sync()
+                dt = time.perf_counter() - t
+                first = dt if first is None else first
+                fwd += dt
+                rows += len(next(iter(batch.values())))
     peak = torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else None
     Path(out).write_text(json.dumps({"load_seconds": round(load, 2), "load_peak_rss_mib": round(rss), "forward_seconds": round(fwd, 3),
                                      "first_batch_seconds": round(first or 0, 3), "rows": rows,
