@@ -30,7 +30,7 @@ from .fingerprint import row_digests, shard_fingerprint
 from .manifest import parse_manifest, read_manifest
 from .schemas import ArraySpec
 from .shardio import ShardLayout, chunk_present, decode_chunk, fast_layout, parse_index
-from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, ObjectStore, open_store, shard_key
+from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, ObjectStore, Prefetching, open_store, shard_key
 
 __all__ = ["CacheReader", "parse_manifest", "row_indices"]  # parse_manifest: cachekit.manifest's, kept here too
 
@@ -78,6 +78,8 @@ class CacheReader:
         self.location = str(location)
         self.verify = verify
         self._store = open_store(self.location, read_only=True, storage_options=storage_options)
+        # a store that downloads ahead and can fetch damaged shards again (remote), else None
+        self._fetcher: Prefetching | None = self._store if isinstance(self._store, Prefetching) else None
         self.objects = ObjectStore(self._store)
         self.manifest = read_manifest(self.objects, self.location)
         if self.manifest.status != "complete" and not allow_incomplete:
@@ -134,8 +136,11 @@ class CacheReader:
 
     # -- metadata and digests ---------------------------------------------------------------------
 
-    def _check_metadata(self) -> None:
-        """Check every metadata document against the manifest and learn each array's shard layout."""
+    def check_metadata(self) -> None:
+        """Check every metadata document (each array's ``zarr.json``) against the manifest's digests
+        and learn each array's shard layout; a :class:`~cachekit.errors.ChecksumError` names the
+        first that is missing or differs. Done once per reader, on first read; ``verify`` calls it
+        up front to report metadata damage on its own."""
         if self._meta_checked:
             return
         arrays = [*self.specs, CHECKSUM_ARRAY]
@@ -164,7 +169,7 @@ class CacheReader:
         """The stored (rows, arrays) digests of ``shard``, verified against the manifest."""
         if shard in self._digests:
             return self._digests[shard]
-        self._check_metadata()
+        self.check_metadata()
         start, stop = self.shard_range(shard)
         digests = self._read_array_chunks(CHECKSUM_ARRAY, shard, None, check=False)[: stop - start]
         if self.verify and self.manifest.shards:
@@ -196,13 +201,21 @@ class CacheReader:
                 self._indices[key] = parse_index(tail, layout, array=name, shard=shard)
         return self._indices[key]
 
+    def decode_shard(self, name: str, shard: int) -> np.ndarray:
+        """Every row of ``shard`` of array ``name``, decoded but not checked against the row digests
+        (``verify`` recomputes and compares them itself, to report every damaged row). Damage below
+        the rows (a chunk outside its shard object, a chunk that does not decode) raises
+        :class:`~cachekit.errors.ChecksumError`."""
+        start, stop = self.shard_range(shard)
+        return self._read_array_chunks(self._names([name])[0], shard, None)[: stop - start]
+
     def _read_array_chunks(self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True) -> np.ndarray:
         """Rows of ``shard`` for the given chunk slots (None: all), decoded, as one array.
 
         The result holds ``len(chunks) * chunk_rows`` rows (or the whole shard's slots), in the order
         of ``chunks``; the caller trims rows past the end of the array.
         """
-        self._check_metadata()
+        self.check_metadata()
         layout = self._layouts[name]
         start, stop = self.shard_range(shard)
         if layout is None:  # unrecognised codec chain: zarr-python reads it
@@ -274,15 +287,14 @@ class CacheReader:
         the background, each checked as it arrives and every row verified when read as always; local
         and fsspec stores ignore the hint.
         """
-        fetch = getattr(self._store, "prefetch", None)
-        if fetch is None:
+        if self._fetcher is None:
             return
         names = self._names(names)
         keys: list[str] = []
         for s in shards:
             self.shard_range(s)
             keys += self._object_keys(s, names)[0 if self.verify and s not in self._digests else 1:]
-        fetch(keys)
+        self._fetcher.prefetch(keys)
 
     def _refetching(self, read: Callable[[], dict[str, Any]]) -> dict[str, Any]:
         """``read()``; where the store can fetch again (remote), a shard whose bytes fail a check is
@@ -290,12 +302,13 @@ class CacheReader:
 
         Errors the store raised after its own retries (they carry ``attempts``) are final at once.
         """
-        attempts = getattr(self._store, "refetch_attempts", 1)
+        fetcher = self._fetcher
+        attempts = 1 if fetcher is None else fetcher.refetch_attempts
         for attempt in range(1, attempts + 1):
             try:
                 return read()
             except ChecksumError as e:
-                if e.shard is None or hasattr(e, "attempts"):
+                if e.shard is None or hasattr(e, "attempts") or fetcher is None:
                     raise
                 if attempt == attempts:
                     if attempts == 1:
@@ -306,7 +319,7 @@ class CacheReader:
                 for name in [*self.specs, CHECKSUM_ARRAY]:
                     self._indices.pop((name, e.shard), None)
                 self._digests.pop(e.shard, None)
-                self._store.refetch(self._object_keys(e.shard, self.specs), attempt)  # type: ignore[attr-defined]
+                fetcher.refetch(self._object_keys(e.shard, self.specs), attempt)
         raise AssertionError("unreachable")
 
     # -- public reads -----------------------------------------------------------------------------

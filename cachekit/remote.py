@@ -167,7 +167,8 @@ class _State:
 class RemoteStore(Store):
     """A read-only Zarr v3 store over HTTP(S) at ``url`` (``http://host:port/v1/caches/NAME/objects/``),
     ``storage_options`` as :class:`RemoteOptions`. Beside zarr's async API: blocking :meth:`read` and
-    :meth:`head` (what cachekit's ObjectStore calls), the reader's :meth:`prefetch` and :meth:`refetch`.
+    :meth:`has` (:class:`~cachekit.store.BlockingReads`, what cachekit's ObjectStore calls), and
+    :meth:`prefetch`, :meth:`refetch` (:class:`~cachekit.store.Prefetching`, the reader's hints and retries).
     """
 
     supports_writes = supports_deletes = supports_listing = False  # the server lists caches, not keys
@@ -256,6 +257,10 @@ class RemoteStore(Store):
         """The object's size, or None when absent."""
         resp = self._fetch(key, "HEAD", {}, whole=False, response=True)
         return None if resp is None else int(resp.headers.get("content-length", 0))
+
+    def has(self, key: str) -> bool:
+        """True when the server has the object (a HEAD request)."""
+        return self.head(key) is not None
 
     def prefetch(self, keys: Iterable[str]) -> None:
         """Start fetching these whole objects in the background (parallel threads); returns at once."""

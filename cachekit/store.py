@@ -8,8 +8,13 @@ content arrays, ``checksums/rows`` holds the per-row xxh3-64 digests (rows x arr
 
 Locations are local paths (zarr's ``LocalStore``, atomic writes) or fsspec URLs (``s3://``,
 ``gs://``, ``file://``; zarr's ``FsspecStore``). ``http(s)://`` locations opened for reading get
-cachekit's :class:`~cachekit.remote.RemoteStore` (whole-shard prefetch, retries, disk cache), which
-:class:`ObjectStore` calls without zarr's event loop in between.
+cachekit's :class:`~cachekit.remote.RemoteStore` (whole-shard prefetch, retries, disk cache).
+
+Two small contracts say what a store can do beyond zarr's async API, so no caller asks which class
+it holds: :class:`BlockingReads` (reads in the calling thread, without zarr's event loop in
+between; :class:`ObjectStore` uses it where a store offers it and runs zarr's API otherwise) and
+:class:`Prefetching` (downloads ahead and fetches damaged objects again; the reader's hints and
+retries). :class:`~cachekit.remote.RemoteStore` implements both.
 """
 
 from __future__ import annotations
@@ -19,28 +24,30 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import zarr
-import zarr.codecs
-from zarr.abc.store import RangeByteRequest, Store, SuffixByteRequest
+from zarr.abc.store import ByteRequest, RangeByteRequest, Store, SuffixByteRequest
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
 from . import dtypes as _dtypes  # noqa: F401  (registers bfloat16 with zarr)
-from .errors import CacheNotFoundError, StorageError
+from .codecs import zarr_compressors
+from .errors import StorageError
 from .remote import RemoteStore
-from .schemas import ArraySpec, CodecSpec
+from .schemas import ArraySpec
 
 __all__ = [
     "CHECKSUM_ARRAY",
     "JOURNAL_PREFIX",
+    "BlockingReads",
     "ObjectStore",
+    "Prefetching",
     "create_content_array",
     "describe_os_error",
     "expected_keys",
@@ -53,7 +60,7 @@ __all__ = [
     "shard_key",
     "storage_error",
     "stray_keys",
-    "zarr_compressors",
+    "zarr_compressors",  # cachekit.codecs', kept here too
 ]
 
 CHECKSUM_ARRAY = "checksums/rows"
@@ -146,17 +153,6 @@ def shard_key(spec_name: str, ndim_row: int, shard: int) -> str:
     return f"{spec_name}/c/" + "/".join([str(shard)] + ["0"] * ndim_row)
 
 
-def zarr_compressors(codec: CodecSpec) -> list[Any] | None:
-    """zarr-python codec objects for a :class:`CodecSpec` (None: bytes codec only)."""
-    if codec.name == "none":
-        return None
-    if codec.name == "zstd":
-        return [zarr.codecs.ZstdCodec(level=codec.level or 3)]
-    cname = codec.name.split("-", 1)[1]
-    shuffle = {"none": "noshuffle", "byte": "shuffle", "bit": "bitshuffle"}[codec.shuffle]
-    return [zarr.codecs.BloscCodec(cname=cname, clevel=codec.level or 5, shuffle=shuffle, typesize=None)]
-
-
 def create_content_array(store: Store, spec: ArraySpec, rows: int, shard_rows: int) -> zarr.Array:
     """Create one sharded array of the cache (shape ``(rows, *row_shape)``, zero fill)."""
     row = tuple(spec.row_shape)
@@ -176,30 +172,74 @@ def create_content_array(store: Store, spec: ArraySpec, rows: int, shard_rows: i
     )
 
 
+@runtime_checkable
+class BlockingReads(Protocol):
+    """A store that reads in the calling thread (:class:`~cachekit.remote.RemoteStore`: blocking HTTP)."""
+
+    def read(self, key: str, byte_range: ByteRequest | None = None) -> np.ndarray | None:
+        """An object (or the part ``byte_range`` names) as a uint8 array; None when absent."""
+        ...
+
+    def has(self, key: str) -> bool:
+        """True when the object exists."""
+        ...
+
+
+@runtime_checkable
+class Prefetching(Protocol):
+    """A store that downloads whole objects ahead of use and can fetch damaged ones again."""
+
+    @property
+    def refetch_attempts(self) -> int:
+        """Times a reader may read an object whose bytes fail a check before giving up (>= 1)."""
+        ...
+
+    def prefetch(self, keys: Iterable[str]) -> None:
+        """Start downloading these whole objects in the background; returns at once."""
+        ...
+
+    def refetch(self, keys: Iterable[str], failures: int) -> None:
+        """Forget these objects after ``failures`` damaged reads, so the next read downloads them again."""
+        ...
+
+
+class _ZarrReads:
+    """:class:`BlockingReads` for any zarr store: its async API, run on zarr's event loop."""
+
+    def __init__(self, store: Store):
+        self.store = store
+
+    def read(self, key: str, byte_range: ByteRequest | None = None) -> np.ndarray | None:
+        buf = sync(self.store.get(key, _PROTO, byte_range=byte_range))
+        return None if buf is None else buf.as_numpy_array()
+
+    def has(self, key: str) -> bool:
+        return bool(sync(self.store.exists(key)))
+
+
 @dataclass
 class ObjectStore:
     """Byte-level access to the objects of one store (the fast read path and the journal).
 
-    Thin synchronous wrappers over zarr's async store API, so every backend behaves the same; a
-    :class:`~cachekit.remote.RemoteStore` is called directly (blocking HTTP in the calling thread).
+    Synchronous: a store with :class:`BlockingReads` is called directly (a RemoteStore: blocking HTTP
+    in the calling thread), any other through thin wrappers over zarr's async API, so every backend
+    behaves the same.
     """
 
     store: Store
+    _reads: BlockingReads = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self._reads = self.store if isinstance(self.store, BlockingReads) else _ZarrReads(self.store)
 
     def get(self, key: str) -> bytes | None:
         """The whole object, or None when absent."""
-        if isinstance(self.store, RemoteStore):
-            got = self.store.read(key)
-            return None if got is None else got.tobytes()
-        buf = sync(self.store.get(key, _PROTO))
-        return None if buf is None else buf.to_bytes()
+        got = self._reads.read(key)
+        return None if got is None else got.tobytes()
 
     def get_array(self, key: str) -> np.ndarray | None:
         """The whole object as a uint8 numpy array (no copy where the backend allows)."""
-        if isinstance(self.store, RemoteStore):
-            return self.store.read(key)
-        buf = sync(self.store.get(key, _PROTO))
-        return None if buf is None else buf.as_numpy_array()
+        return self._reads.read(key)
 
     def get_mapped(self, key: str) -> np.ndarray | None:
         """The whole object as a uint8 array, memory-mapped (copy-on-write) on local disk.
@@ -220,19 +260,13 @@ class ObjectStore:
 
     def get_range(self, key: str, start: int, stop: int) -> bytes | None:
         """Bytes ``[start, stop)`` of an object."""
-        if isinstance(self.store, RemoteStore):
-            got = self.store.read(key, RangeByteRequest(start, stop))
-            return None if got is None else got.tobytes()
-        buf = sync(self.store.get(key, _PROTO, byte_range=RangeByteRequest(start, stop)))
-        return None if buf is None else buf.to_bytes()
+        got = self._reads.read(key, RangeByteRequest(start, stop))
+        return None if got is None else got.tobytes()
 
     def get_suffix(self, key: str, n: int) -> bytes | None:
         """The last ``n`` bytes of an object."""
-        if isinstance(self.store, RemoteStore):
-            got = self.store.read(key, SuffixByteRequest(n))
-            return None if got is None else got.tobytes()
-        buf = sync(self.store.get(key, _PROTO, byte_range=SuffixByteRequest(n)))
-        return None if buf is None else buf.to_bytes()
+        got = self._reads.read(key, SuffixByteRequest(n))
+        return None if got is None else got.tobytes()
 
     def set(self, key: str, data: bytes) -> None:
         """Write an object (atomically on LocalStore: temporary file, then rename)."""
@@ -248,9 +282,7 @@ class ObjectStore:
 
     def exists(self, key: str) -> bool:
         """True when the object exists."""
-        if isinstance(self.store, RemoteStore):
-            return self.store.head(key) is not None
-        return bool(sync(self.store.exists(key)))
+        return self._reads.has(key)
 
     def list_prefix(self, prefix: str) -> list[str]:
         """Keys under ``prefix``."""

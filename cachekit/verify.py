@@ -77,7 +77,7 @@ def _check_shard(reader: CacheReader, shard: int) -> tuple[list[Problem], dict[s
     rec = reader.manifest.shards[shard]
     for j, name in enumerate(reader.array_names):
         try:
-            data = reader._read_array_chunks(name, shard, None)[: stop - start]
+            data = reader.decode_shard(name, shard)
         except ChecksumError as e:
             problems.append(Problem(name, shard, "decode", str(e)))
             continue
@@ -107,7 +107,7 @@ def _verify(reader: CacheReader, location: str, workers: int, storage_options: d
             ) -> tuple[VerifyReport, dict[str, np.ndarray | None]]:
     problems: list[Problem] = []
     try:
-        reader._check_metadata()
+        reader.check_metadata()
     except ChecksumError as e:
         problems.append(Problem(e.array or "?", None, "metadata", str(e)))
         report = VerifyReport(location, reader.fingerprint, None, reader.num_shards, len(reader.array_names), problems)
