@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .tasks import COLOR_NAMES, TASKS  # the instructions (and target names), shared with the teachers' presets
+
 if TYPE_CHECKING:  # lerobot (and torch) are imported lazily: ToyEnv itself needs numpy only
     from lerobot.datasets import LeRobotDataset
 
@@ -53,8 +55,6 @@ __all__ = [
     "toy_features",
 ]
 
-#: Target colour names, in task-index order.
-COLOR_NAMES: tuple[str, ...] = ("red", "green", "blue", "yellow")
 #: RGB colour of each target, keyed by name.
 COLORS: dict[str, tuple[int, int, int]] = {
     "red": (220, 40, 40),
@@ -62,8 +62,6 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "blue": (50, 90, 230),
     "yellow": (230, 210, 40),
 }
-#: The four language instructions; task index ``i`` names target ``COLOR_NAMES[i]``.
-TASKS: tuple[str, ...] = tuple(f"move to the {name} target" for name in COLOR_NAMES)
 
 IMAGE_KEY = "observation.images.image"
 WRIST_IMAGE_KEY = "observation.images.wrist_image"

@@ -42,7 +42,7 @@ from torch import nn
 from ..errors import TeacherError
 from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
-from ..toy import TASKS
+from ..tasks import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, apply_adapter, checkpoint_digest, file_digest, save_teacher, state_dict_bytes
 from .statistics import CheckpointStatistics
