@@ -12,27 +12,17 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import numcodecs
 import numpy as np
 import torch
 
 from .build import resolve_arrays
+from .codecs import numcodecs_compressor
 from .dtypes import numpy_dtype, to_numpy
 from .errors import ConfigError
-from .schemas import CodecSpec
 from .source import PreparedRows, collate_rows, open_source
 from .teachers import load_teacher
 
 __all__ = ["format_plan", "plan"]
-
-
-def _numcodec(codec: CodecSpec) -> Any:
-    if codec.name == "none":
-        return None
-    if codec.name == "zstd":
-        return numcodecs.Zstd(level=codec.level or 3)
-    shuffle = {"none": numcodecs.Blosc.NOSHUFFLE, "byte": numcodecs.Blosc.SHUFFLE, "bit": numcodecs.Blosc.BITSHUFFLE}[codec.shuffle]
-    return numcodecs.Blosc(cname=codec.name.split("-", 1)[1], clevel=codec.level or 5, shuffle=shuffle)
 
 
 def plan(teacher: str, *, dataset: str | None = None, root: str | None = None, rows: int | None = None,
@@ -80,7 +70,7 @@ def plan(teacher: str, *, dataset: str | None = None, root: str | None = None, r
         ratio = 1.0 if spec.codec.name == "none" else None  # exact: the bytes codec stores logical bytes
         if spec.name in sample and ratio is None:
             raw = np.ascontiguousarray(sample[spec.name]).tobytes()
-            ratio = len(raw) / max(1, len(_numcodec(spec.codec).encode(raw)))
+            ratio = len(raw) / max(1, len(numcodecs_compressor(spec.codec).encode(raw)))
         stored = logical / ratio if ratio else None
         total_logical += logical
         total_stored += stored if stored is not None else logical

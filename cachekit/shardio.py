@@ -18,6 +18,7 @@ import google_crc32c
 import numcodecs
 import numpy as np
 
+from .codecs import decoder_config
 from .errors import ChecksumError
 
 __all__ = ["ShardLayout", "decode_chunk", "fast_layout", "parse_index"]
@@ -69,13 +70,8 @@ def fast_layout(meta: dict[str, Any], dtype: np.dtype) -> ShardLayout | None:
         return None
     compressor: dict[str, Any] | None = None
     if len(inner) == 2:
-        c = inner[1]
-        conf = dict(c.get("configuration") or {})
-        if c.get("name") == "zstd":
-            compressor = {"id": "zstd", "level": conf.get("level", 0)}
-        elif c.get("name") == "blosc":
-            compressor = {"id": "blosc"}  # blosc frames describe themselves; decoding needs no parameters
-        else:
+        compressor = decoder_config(inner[1].get("name"), dict(inner[1].get("configuration") or {}))
+        if compressor is None:  # not a compressor cachekit writes: zarr-python reads it
             return None
     elif len(inner) > 2:
         return None
