@@ -207,3 +207,24 @@ def test_public_import_paths() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_layers() -> None:
+    """Named one-way dependencies (imports inside functions included): the teachers never reach the
+    toy environment, the dataset never reaches the loader, the manifest and the stores never reach
+    the reader or the writer."""
+    graph = import_graph(find_modules(package_dirs()), deferred=True)
+
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph[todo.pop()] - seen:
+                seen.add(nxt)
+                todo.append(nxt)
+        return seen
+
+    for module in [m for m in graph if m.startswith("cachekit.teachers")]:
+        assert "cachekit.toy" not in reach(module), module
+    assert "cachekit.loader" not in reach("cachekit.dataset")
+    for module in ("cachekit.manifest", "cachekit.store", "cachekit.remote", "cachekit.codecs", "cachekit.shardio"):
+        assert not {"cachekit.reader", "cachekit.writer"} & reach(module), module
