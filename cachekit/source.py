@@ -2,7 +2,7 @@
 
 ``open_source`` validates the dataset before any work is done (LeRobot v3 layout, the keys the
 teacher needs, shapes, finite actions and state, no empty episodes) and resolves the key mapping:
-role -> dataset key, with defaults that cover the common LIBERO ports (see REFERENCE.md) and
+role -> dataset key, with defaults that cover the common LIBERO ports (:data:`DEFAULT_KEYS`) and
 ``--map role=key`` overrides. ``PreparedRows`` is the torch Dataset the build's DataLoader workers
 run: it opens the LeRobotDataset lazily in each worker, decodes one row and calls the teacher's
 ``prepare`` on it.

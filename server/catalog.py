@@ -9,7 +9,7 @@ it, and a name must consist of URL-unreserved characters and contain no segment 
 
 Each cache found is checked once per change of its ``zarr.json`` (inode, size, mtime):
 
-* the manifest is parsed and its self-digest checked (:func:`cachekit.reader.parse_manifest`);
+* the manifest is parsed and its self-digest checked (:func:`cachekit.manifest.parse_manifest`);
 * :class:`~cachekit.reader.CacheReader` refuses it unless it is complete;
 * every metadata document (``zarr.json`` of arrays and groups) must match the manifest's
   ``metadata_digests`` (these are the bytes a Zarr client reads to decode what it fetches), and the stored row digests of every shard must

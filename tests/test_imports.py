@@ -228,3 +228,13 @@ def test_layers() -> None:
     assert "cachekit.loader" not in reach("cachekit.dataset")
     for module in ("cachekit.manifest", "cachekit.store", "cachekit.remote", "cachekit.codecs", "cachekit.shardio"):
         assert not {"cachekit.reader", "cachekit.writer"} & reach(module), module
+
+
+def test_architecture_names_every_module() -> None:
+    """docs/architecture.md's module table names every module by its path in the repository."""
+    text = (REPO / "docs" / "architecture.md").read_text()
+    table = {line.split("|")[1].strip() for line in text.splitlines() if line.startswith("| `")}
+    named = {part.strip().strip("`") for cell in table for part in cell.split(",")}
+    files = {str(p.relative_to(REPO)) for p in find_modules(package_dirs()).values()}
+    assert not files - named, f"docs/architecture.md does not name {sorted(files - named)}"
+    assert not named - files, f"docs/architecture.md names modules that do not exist: {sorted(named - files)}"

@@ -1,4 +1,4 @@
-"""Shared parts of the Prismatic-VLM teachers (OpenVLA-OFT and CogACT), see REFERENCE.md.
+"""Shared parts of the Prismatic-VLM teachers (OpenVLA-OFT and CogACT).
 
 A Prismatic VLM is a fused vision backbone (DINOv2 + SigLIP ViTs from timm; features of each
 tower's second-to-last block, concatenated per patch) -> a fused GELU-MLP projector (fc1/fc2/fc3)

@@ -37,10 +37,10 @@ What it measures
     ``--shard-rows`` rows for the batch readers, single rows for MDS and WebDataset.
 
 How to run
-    /work/main/.venv/bin/python -m pip install --no-deps -r tools/bench/requirements.txt   # MDS
-    /work/main/.venv/bin/python tools/bench/read.py                  # defaults: 2000 rows, ~3-4 min
-    /work/main/.venv/bin/python tools/bench/read.py --rows 512 --only ck-none,memmap,ts-none
-    /work/main/.venv/bin/python tools/bench/read.py --profile ck-none   # cProfile of one pass
+    ./dev run python -m pip install --no-deps -r tools/bench/requirements.txt   # MDS
+    ./dev bench read                  # defaults: 2000 rows, ~3-4 min
+    ./dev bench read --rows 512 --only ck-none,memmap,ts-none
+    ./dev bench read --profile ck-none   # cProfile of one pass
 
     Data goes under ``--workdir`` (default /tmp/cachekit-bench; ~7.5 x rows x 760 KB of disk,
     11.5 GB at 2000 rows) and is removed at the end unless ``--keep``. All stores stay in the page

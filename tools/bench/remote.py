@@ -32,8 +32,8 @@ What it measures
     the server.
 
 How to run
-    /work/main/.venv/bin/python tools/bench/remote.py                 # 512 rows (~0.4 GB), ~2 min
-    /work/main/.venv/bin/python tools/bench/remote.py --rows 1024 --repeats 5 --only remote-4,httpx-4
+    ./dev bench remote                 # 512 rows (~0.4 GB), ~2 min
+    ./dev bench remote --rows 1024 --repeats 5 --only remote-4,httpx-4
 
     Data goes under ``--workdir`` (default /tmp/cachekit-bench-remote), removed unless ``--keep``
     (a kept cache is reused by the next run with the same ``--rows``/``--shard-rows``).

@@ -38,11 +38,11 @@ What it measures
 
 How to run
     ./dev bench serve                                                # ~1 GB of disk, ~3 min
-    /work/main/.venv/bin/python tools/bench/serve.py                 # the same (installs Debian's
+    ./dev bench serve                 # the same (installs Debian's
                                                                      # nginx with apt-get if missing, as root)
-    /work/main/.venv/bin/python tools/bench/serve.py --rows 512 --repeats 3
-    /work/main/.venv/bin/python tools/bench/serve.py --only cachekit-1 --streams 1   # no nginx needed
-    /work/main/.venv/bin/python tools/bench/serve.py --only cachekit-1,cachekit-2 --streams 0 --requests 5000
+    ./dev bench serve --rows 512 --repeats 3
+    ./dev bench serve --only cachekit-1 --streams 1   # no nginx needed
+    ./dev bench serve --only cachekit-1,cachekit-2 --streams 0 --requests 5000
 
     Data goes under ``--workdir`` (default /tmp/cachekit-bench-serve); removed unless ``--keep``
     (a kept cache is reused by the next run with the same ``--rows``/``--shard-rows``).

@@ -36,9 +36,9 @@ Peers (benchmark-only installs: tools/bench/requirements.txt)
     hf      load_from_disk(...).with_format("numpy").shuffle(seed) (a global shuffle: random rows)
 
 How to run
-    /work/main/.venv/bin/python tools/bench/shuffle.py                    # 3072 rows, ~10 min
-    /work/main/.venv/bin/python tools/bench/shuffle.py --rows 1024 --only ck,mds
-    /work/main/.venv/bin/python tools/bench/shuffle.py --quality-only
+    ./dev bench shuffle                    # 3072 rows, ~10 min
+    ./dev bench shuffle --rows 1024 --only ck,mds
+    ./dev bench shuffle --quality-only
 """
 
 from __future__ import annotations

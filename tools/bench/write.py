@@ -29,9 +29,9 @@ What it measures
     validate and zarr-encode+io only the loop over shards is timed, not creating the arrays.
 
 How to run
-    /work/main/.venv/bin/python tools/bench/write.py                  # defaults: 2000 rows, ~2 min
-    /work/main/.venv/bin/python tools/bench/write.py --rows 512 --variants none,lz4,zstd
-    /work/main/.venv/bin/python tools/bench/write.py --profile        # cProfile of writer-sync
+    ./dev bench write                  # defaults: 2000 rows, ~2 min
+    ./dev bench write --rows 512 --variants none,lz4,zstd
+    ./dev bench write --profile        # cProfile of writer-sync
 
     Data goes under ``--workdir`` (default /tmp/cachekit-bench) and is removed at the end.
 """
