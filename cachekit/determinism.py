@@ -39,8 +39,9 @@ SETTINGS: dict[str, Any] = {"torch_seed": 0, "deterministic_algorithms": True, "
 def _precision_settings() -> list[tuple[Any, str]]:
     """The ``fp32_precision`` attributes of torch's newer precision API that this torch has."""
     b = torch.backends
+    mkldnn = getattr(b, "mkldnn", None)
     owners = [b, b.cuda.matmul, b.cudnn, getattr(b.cudnn, "conv", None), getattr(b.cudnn, "rnn", None),
-              getattr(b, "mkldnn", None), *(getattr(getattr(b, "mkldnn", None), n, None) for n in ("matmul", "conv", "rnn"))]
+              mkldnn, *(getattr(mkldnn, n, None) for n in ("matmul", "conv", "rnn"))]
     return [(o, "fp32_precision") for o in owners if o is not None and hasattr(o, "fp32_precision")]
 
 
@@ -60,7 +61,8 @@ def deterministic() -> Iterator[dict[str, Any]]:
     threads = torch.get_num_threads()
     algorithms = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
     flags = (cudnn.benchmark, cudnn.deterministic)
-    legacy = (_read(lambda: matmul.allow_tf32), _read(lambda: cudnn.allow_tf32), _read(torch.get_float32_matmul_precision))
+    legacy = (_read(lambda: matmul.allow_tf32), _read(lambda: cudnn.allow_tf32),
+              _read(torch.get_float32_matmul_precision))
     precision = [(o, a, getattr(o, a)) for o, a in _precision_settings()]
     cublas = os.environ.get(CUBLAS_KEY)
     rng = torch.get_rng_state()

@@ -26,7 +26,8 @@ from .fingerprint import digest_json
 from .schemas import FORMAT_VERSION, MIN_FORMAT_VERSION, Manifest
 from .store import ObjectStore
 
-__all__ = ["MANIFEST_KEY", "manifest_digest", "parse_manifest", "read_manifest", "read_root_attributes", "write_manifest"]
+__all__ = ["MANIFEST_KEY", "manifest_digest", "parse_manifest", "read_manifest", "read_root_attributes",
+           "write_manifest"]
 
 #: The root group attribute that holds the manifest.
 MANIFEST_KEY = "cachekit"
