@@ -116,8 +116,9 @@ class RowBatch(Sequence[dict[str, torch.Tensor]]):
 
 def collate(batch: Any) -> Any:
     """``DataLoader`` collate for :class:`CacheDataset`: a :class:`RowBatch` passes through as its
-    collated dict (no copy); anything else goes to torch's ``default_collate``. (:class:`CacheLoader`
-    uses it too, through its own collate that also passes its workers' deliveries through.)"""
+    collated dict (no copy); anything else goes to torch's ``default_collate``.
+    (:class:`~cachekit.loader.CacheLoader` uses it through its own collate, which also passes its
+    workers' deliveries through.)"""
     if isinstance(batch, RowBatch):
         return batch.collated
     return default_collate(batch)
