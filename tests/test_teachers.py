@@ -247,15 +247,15 @@ def test_bad_checkpoint_directories(teacher, tmp_path):
 def test_family_table_names_every_family():
     """The checkpoint family table is written out, not filled by imports: it names every adapter class
     that declares a family (and only those), each under the name its config writes."""
-    from cachekit.teachers.families import FAMILIES
+    from cachekit.teachers.families import FAMILIES as table  # (FAMILIES here: this file's preset names)
     from cachekit.teachers.prismatic import PrismaticTeacher
 
     def subclasses(c):
         return [c, *(s for d in c.__subclasses__() for s in subclasses(d))]
 
     declared = {c.family: c for c in subclasses(PrismaticTeacher) if "family" in c.__dict__}
-    assert FAMILIES == declared and set(FAMILIES) == {"oft", "cogact"}
-    for family, cls in FAMILIES.items():
+    assert table == declared and set(table) == {"oft", "cogact"}
+    for family, cls in table.items():
         assert cls.config_cls.model_fields["cachekit_family"].default == family
 
 
