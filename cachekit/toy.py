@@ -110,10 +110,9 @@ class ToyEnv:
       (outside the arena is black).
     * ``"state"``: float32 ``(8,)`` = ``[x, y, ox, oy, gripper, 0, 0, 0]``, where ``(ox, oy)`` is the
       offset from the end effector to the named target (world units) and ``gripper`` is -1 (open) or
-      +1 (closed). The offset stands in for perception: the demo's teachers are too small to learn
-      to find the named disc in the frames within minutes on two CPU cores, and the velocity this
-      entry held before let them copy the last step instead (low offline error, no closed-loop
-      success: docs/performance.md, "The paper in miniature"). The frames still show everything.
+      +1 (closed). The offset stands in for perception the demo's tiny teachers cannot learn in
+      minutes on two CPU cores (the velocity held here before let them copy the last step instead:
+      docs/performance.md, "The paper in miniature"). The frames still show everything.
 
     An action is float32 ``(7,)`` = ``[dx, dy, 0, 0, 0, 0, gripper]``; ``dx, dy`` are clipped to
     ``[-0.1, 0.1]``, the position to the arena, and the gripper closes when ``action[6] > 0``.

@@ -41,8 +41,9 @@ from pydantic import Field, model_validator
 from torch import nn
 
 from ..schemas import ArraySpec
+from .configs import _Config
 from .prismatic import (
-    LLAMA2_7B, TINY_LLM, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _Config, dinosiglip_towers,
+    LLAMA2_7B, TINY_LLM, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, dinosiglip_towers,
 )
 
 __all__ = ["ActionModel", "COGACT_7B", "CogactConfig", "CogactPolicy", "CogactTeacher", "DIT_SIZES", "DiT", "DitConfig",
