@@ -16,7 +16,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import xxhash
 from torch import nn
@@ -26,7 +26,7 @@ from ..errors import TeacherError
 if TYPE_CHECKING:
     from .prismatic import PrismaticTeacher
 
-__all__ = ["ADAPTER_CONFIG", "ADAPTER_WEIGHTS", "CONFIG_FILE", "WEIGHTS_FILE", "apply_adapter", "checkpoint_digest", "file_digest",
+__all__ = ["ADAPTER_CONFIG", "ADAPTER_WEIGHTS", "CONFIG_FILE", "WEIGHTS_FILE", "apply_adapter", "checkpoint_digest", "file_digest", "read_config",
            "save_teacher", "state_dict_bytes"]
 
 CONFIG_FILE = "config.json"
@@ -104,3 +104,16 @@ def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite:
     teacher.tokenizer.save_pretrained(str(d))
     _atomic_write(d / CONFIG_FILE, json.dumps(teacher.config.model_dump(mode="json"), indent=2).encode())
     return d
+
+
+def read_config(d: Path) -> dict[str, Any]:
+    """``config.json`` of a checkpoint directory as a dict (one-line errors)."""
+    if not (d / CONFIG_FILE).is_file():
+        raise TeacherError(f"teacher directory {d} is not a checkpoint: no {CONFIG_FILE}")
+    try:
+        raw = json.loads((d / CONFIG_FILE).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not readable JSON ({e})") from None
+    if not isinstance(raw, dict):
+        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not a JSON object")
+    return raw

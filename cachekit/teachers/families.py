@@ -10,14 +10,13 @@ themselves load on first use).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
 from pydantic import ValidationError
 
 from ..errors import TeacherError
-from .checkpoint import CONFIG_FILE, WEIGHTS_FILE
+from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, read_config
 from .cogact import CogactTeacher
 from .oft import OftTeacher
 from .prismatic import PrismaticTeacher
@@ -31,13 +30,8 @@ FAMILIES: dict[str, type[PrismaticTeacher]] = {OftTeacher.family: OftTeacher, Co
 def load_checkpoint(directory: str | Path, *, device: str | torch.device | None = None) -> PrismaticTeacher:
     """The teacher saved in ``directory``; every defect is a one-line :class:`TeacherError`. Weights load lazily."""
     d = Path(directory)
-    if not (d / CONFIG_FILE).is_file():
-        raise TeacherError(f"teacher directory {d} is not a checkpoint: no {CONFIG_FILE}")
-    try:
-        raw = json.loads((d / CONFIG_FILE).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not readable JSON ({e})") from None
-    family = raw.get("cachekit_family") if isinstance(raw, dict) else None
+    raw = read_config(d)
+    family = raw.get("cachekit_family")
     if family is None:
         raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} has no 'cachekit_family' (not a cachekit teacher checkpoint)")
     if family not in FAMILIES:

@@ -20,7 +20,6 @@ name), so two builds from the same download are the same teacher.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,22 +31,9 @@ from torch import nn
 from ..errors import TeacherError
 from ..fingerprint import combine_hex, digest_json
 from ..schemas import TeacherProvenance
-from .checkpoint import CONFIG_FILE, file_digest
+from .checkpoint import CONFIG_FILE, file_digest, read_config
 
 __all__ = ["KeyMapping", "Source", "UpstreamWeights", "detect_layout", "load_pt", "read_config", "safetensors_keys"]
-
-
-def read_config(d: Path) -> dict[str, Any]:
-    """``config.json`` of a checkpoint directory as a dict (one-line errors)."""
-    if not (d / CONFIG_FILE).is_file():
-        raise TeacherError(f"teacher directory {d} is not a checkpoint: no {CONFIG_FILE}")
-    try:
-        raw = json.loads((d / CONFIG_FILE).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not readable JSON ({e})") from None
-    if not isinstance(raw, dict):
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} is not a JSON object")
-    return raw
 
 
 def detect_layout(d: Path) -> str:
