@@ -381,26 +381,74 @@ class CacheReader:
         idx = row_indices(indices, self.rows)
         names = self._names(names)
         S = self.manifest.shard_rows
-        by_shard: dict[int, list[int]] = defaultdict(list)
-        for pos, r in enumerate(idx.tolist()):
-            by_shard[r // S].append(pos)
         out = {n: np.empty((idx.size, *self.specs[n].row_shape), dtype=dtypes.numpy_dtype(self.specs[n].dtype)) for n in names}
-        for shard, positions in sorted(by_shard.items()):
+        if idx.size == 0:
+            return _maybe_torch(out, torch)
+        shard_of = idx // S
+        ascending = bool(np.all(idx[1:] >= idx[:-1]))
+        order = None if ascending else np.argsort(shard_of, kind="stable")  # positions grouped by shard, in order
+        grouped = shard_of if order is None else shard_of[order]
+        cuts = [0, *(np.flatnonzero(grouped[1:] != grouped[:-1]) + 1).tolist(), idx.size]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            shard = int(grouped[a])
+            positions: slice | np.ndarray = slice(a, b) if order is None else order[a:b]
             local = idx[positions] - shard * S
             for name in names:
-                C = self.specs[name].chunk_rows
-                chunk_ids = np.unique(local // C)
-                slot = {int(k): i for i, k in enumerate(chunk_ids)}
-                n_slots = -(-(self.shard_range(shard)[1] - shard * S) // C)
-                data = self._read_array_chunks(name, shard, None if len(chunk_ids) == n_slots else chunk_ids.tolist())
-                if len(chunk_ids) == n_slots:
-                    rows_in_data = local
-                else:
-                    rows_in_data = np.array([slot[int(r // C)] * C + int(r % C) for r in local], dtype=np.int64)
-                picked = data[rows_in_data]
-                self._verify_rows(name, shard, local, picked)
-                out[name][positions] = picked
+                self._gather_rows(name, shard, local, out[name], positions)
         return _maybe_torch(out, torch)
+
+    def _gather_rows(self, name: str, shard: int, local: np.ndarray, dest: np.ndarray, positions: slice | np.ndarray) -> None:
+        """Verify rows ``local`` of ``shard`` (shard-local, as asked) and write them to ``dest[positions]``:
+        one copy from the decoded chunks, no intermediate. ``positions`` is a slice when the rows ascend.
+
+        A contiguous run is verified and copied block by block (a block still in cache when copied);
+        other ascending rows are gathered straight into their slice of ``dest``; rows in any order go
+        row by row (large rows) or by one fancy-index assignment (small ones). Each distinct row is
+        hashed once; a mismatch names the first bad row in the order asked, as before.
+        """
+        C = self.specs[name].chunk_rows
+        chunk_ids = np.unique(local // C)
+        n_slots = -(-(self.shard_range(shard)[1] - shard * self.manifest.shard_rows) // C)
+        every = len(chunk_ids) == n_slots
+        data = self._read_array_chunks(name, shard, None if every else chunk_ids.tolist())
+        rows = local if every else np.searchsorted(chunk_ids, local // C) * C + local % C  # rows of ``data``
+        row_nbytes = max(1, dest.dtype.itemsize * int(np.prod(dest.shape[1:], dtype=np.int64)))
+        if isinstance(positions, slice) and (local.size == 1 or bool(np.all(local[1:] - local[:-1] == 1))):
+            first = int(rows[0])
+            block = max(1, _BLOCK_BYTES // row_nbytes)
+            for i in range(0, local.size, block):
+                view = data[first + i:first + min(i + block, local.size)]
+                self._verify_rows(name, shard, local[i:i + block], view)
+                dest[positions.start + i:positions.start + i + len(view)] = view
+            return
+        self._verify_at(name, shard, local, data, rows)
+        if isinstance(positions, slice):
+            np.take(data, rows, axis=0, out=dest[positions], mode="clip")  # rows are in range: no buffered copy
+        elif row_nbytes >= _ROW_LOOP_BYTES:
+            for p, r in zip(positions.tolist(), rows.tolist()):
+                dest[p] = data[r]
+        else:
+            dest[positions] = data[rows]
+
+    def _verify_at(self, name: str, shard: int, local: np.ndarray, data: np.ndarray, rows: np.ndarray) -> None:
+        """Check rows ``rows`` of ``data`` (shard-local rows ``local``) against the row digests, each
+        distinct row hashed once in place; the error names the first bad row in the order of ``local``."""
+        if not self.verify:
+            return
+        uniq, at, inverse = np.unique(local, return_index=True, return_inverse=True)
+        flat = np.ascontiguousarray(data).reshape(len(data), -1).view(np.uint8)
+        h = xxhash.xxh3_64_intdigest
+        actual = np.fromiter((h(flat[r]) for r in rows[at].tolist()), dtype=np.uint64, count=uniq.size)
+        expected = self.row_digests(shard)[uniq, self._column[name]]
+        bad = expected != actual
+        if bad.any():
+            i = int(np.flatnonzero(bad[inverse.reshape(-1)])[0])
+            j = int(inverse.reshape(-1)[i])
+            start, _ = self.shard_range(shard)
+            raise ChecksumError(
+                "row does not match its digest", array=name, shard=shard, row=start + int(local[i]),
+                expected=f"{int(expected[j]):016x}", actual=f"{int(actual[j]):016x}",
+            )
 
     def stored_nbytes(self, name: str) -> int:
         """Bytes the array's shard objects occupy in storage."""
@@ -414,6 +462,10 @@ class CacheReader:
             except FileNotFoundError:  # an all-fill shard is not stored at all
                 pass
         return total
+
+
+_BLOCK_BYTES = 256 << 10  # contiguous rows: verified then copied in blocks of about this size (in L2)
+_ROW_LOOP_BYTES = 64 << 10  # rows in any order at least this large are copied one by one, no temporary
 
 
 def _maybe_torch(out: dict[str, np.ndarray], torch: bool) -> dict[str, Any]:

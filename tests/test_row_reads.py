@@ -1,0 +1,128 @@
+"""Row reads (``read_rows`` / ``read_indices``) against whole-shard reads, bit for bit.
+
+Each row set takes its own path through the reader (a contiguous run copied block by block, other
+ascending rows gathered into their slice of the output, rows in any order copied row by row or by
+one fancy-index assignment), so every kind of set is compared with slices of ``read_shard`` for
+arrays with large rows (past the block and row-loop sizes) and small ones, stored uncompressed
+(whole-shard views) and compressed (decoded chunks), read whole and chunk by chunk. A damaged row is
+named as before: the first bad row in the order asked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cachekit  # noqa: F401  (registers bfloat16 with zarr-python)
+from cachekit.errors import ChecksumError
+from cachekit.reader import CacheReader
+from cachekit.store import shard_key
+
+from ._factories import BF16, CODECS, as_bytes, write_cache
+
+ROWS, S = 50, 16  # shards of 16, 16, 16 and 2 rows
+
+
+def make_data(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {
+        "teacher/hidden": rng.standard_normal((ROWS, 160, 256)).astype(np.float32).astype(BF16),  # 80 KiB rows
+        "inputs/image": rng.integers(0, 256, size=(ROWS, 32, 32, 3), dtype=np.uint8),  # 3 KiB rows
+        "targets/actions": rng.standard_normal((ROWS, 4, 7)).astype(np.float32),
+        "index/frame": rng.integers(0, 2**40, size=ROWS, dtype=np.int64),
+    }
+
+
+CHUNKS = {"teacher/hidden": 4, "inputs/image": 8, "targets/actions": 16, "index/frame": 16}
+
+ROW_SETS = {
+    "one row": [17],
+    "contiguous in a chunk": list(range(4, 7)),
+    "contiguous whole shard": list(range(16, 32)),
+    "contiguous spanning shards and chunks": list(range(13, 49)),
+    "contiguous to the end": list(range(30, 50)),
+    "everything": list(range(50)),
+    "sorted with gaps": [0, 2, 3, 9, 15, 16, 31, 40, 49],
+    "sorted with repeats": [5, 5, 6, 6, 6, 20, 20, 48, 49, 49],
+    "reversed": list(range(49, -1, -1)),
+    "reversed in a shard": [12, 11, 10, 9],
+    "shuffled with repeats": [44, 0, 13, 13, 44, 7, 36, 35, 1, 0, 49, 18],
+    "repeated one row": [33] * 5,
+}
+
+
+@pytest.fixture(scope="module", params=["none", "zstd"])
+def cache(request, tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
+    path = tmp_path_factory.mktemp(f"rows-{request.param}") / "c.zarr"
+    data = make_data(np.random.default_rng(13))
+    write_cache(path, data, shard_rows=S, chunk_rows=CHUNKS, codecs={n: CODECS[request.param] for n in data})
+    return path, data
+
+
+def shard_reference(r: CacheReader) -> dict[str, np.ndarray]:
+    """Every row, as whole-shard reads concatenated."""
+    shards = [r.read_shard(s) for s in range(r.num_shards)]
+    return {n: np.concatenate([sh[n] for sh in shards]) for n in r.array_names}
+
+
+@pytest.mark.parametrize("rows", ROW_SETS.values(), ids=ROW_SETS.keys())
+def test_read_indices_equal_slices_of_read_shard(cache, rows: list[int]) -> None:
+    path, data = cache
+    r = CacheReader(str(path))
+    want = shard_reference(r)
+    for name in want:  # the reference itself is the data written
+        assert np.array_equal(as_bytes(want[name]), as_bytes(data[name])), name
+    idx = np.array(rows, dtype=np.int64)
+    got = CacheReader(str(path)).read_indices(idx)
+    for name, w in want.items():
+        assert got[name].dtype == w.dtype and got[name].shape == (len(rows), *w.shape[1:]), name
+        assert np.array_equal(as_bytes(got[name]), as_bytes(w[idx])), f"{name} rows {rows}"
+        assert got[name].flags.c_contiguous and got[name].flags.writeable, name
+    if rows == list(range(rows[0], rows[-1] + 1)):
+        ranged = CacheReader(str(path)).read_rows(rows[0], rows[-1] + 1)
+        for name, w in want.items():
+            assert np.array_equal(as_bytes(ranged[name]), as_bytes(w[rows[0]:rows[-1] + 1])), f"{name} read_rows"
+
+
+def test_read_rows_is_a_copy(cache) -> None:
+    """Writing into what read_rows returned changes neither the cache nor a later read."""
+    path, data = cache
+    r = CacheReader(str(path))
+    first = r.read_rows(16, 32, ["teacher/hidden"])["teacher/hidden"]
+    first[...] = 0
+    again = r.read_rows(16, 32, ["teacher/hidden"])["teacher/hidden"]
+    assert np.array_equal(as_bytes(again), as_bytes(data["teacher/hidden"][16:32]))
+
+
+def damage_rows(path: Path, name: str, rows: list[int]) -> None:
+    """Flip one byte of each of ``rows`` (shard 1, uncompressed) in the stored shard object."""
+    r = CacheReader(str(path))
+    r._check_metadata()
+    layout = r._layouts[name]
+    index = r._shard_index(name, 1, layout)
+    obj = path / shard_key(name, len(layout.row_shape), 1)
+    raw = bytearray(obj.read_bytes())
+    row_nbytes = layout.chunk_nbytes // layout.chunk_rows
+    for row in rows:
+        k, i = divmod(row - S, layout.chunk_rows)
+        raw[int(index[k, 0]) + i * row_nbytes + 7] ^= 0xFF
+    obj.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("rows, first_bad", [
+    ([16, 17, 18, 19, 20, 21, 22, 23, 24], 18),  # contiguous: the lowest
+    ([16, 18, 18, 23, 30], 18),                   # ascending with a repeat
+    ([30, 23, 18, 16], 23),                       # any order: the first asked
+    ([23, 0, 18, 23], 23),
+])
+def test_damaged_row_is_named_in_the_order_asked(tmp_path: Path, rows: list[int], first_bad: int) -> None:
+    data = make_data(np.random.default_rng(5))
+    path = tmp_path / "c.zarr"
+    write_cache(path, data, shard_rows=S, chunk_rows=CHUNKS)
+    damage_rows(path, "inputs/image", [18, 23])
+    with pytest.raises(ChecksumError) as e:
+        CacheReader(str(path)).read_indices(rows)
+    assert (e.value.array, e.value.shard, e.value.row) == ("inputs/image", 1, first_bad)
+    ok = CacheReader(str(path)).read_indices([31, 16, 17], ["inputs/image"])["inputs/image"]
+    assert np.array_equal(ok, data["inputs/image"][[31, 16, 17]])  # the undamaged rows still read
