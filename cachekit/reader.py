@@ -401,10 +401,11 @@ class CacheReader:
         """Verify rows ``local`` of ``shard`` (shard-local, as asked) and write them to ``dest[positions]``:
         one copy from the decoded chunks, no intermediate. ``positions`` is a slice when the rows ascend.
 
-        A contiguous run is verified and copied block by block (a block still in cache when copied);
-        other ascending rows are gathered straight into their slice of ``dest``; rows in any order go
-        row by row (large rows) or by one fancy-index assignment (small ones). Each distinct row is
-        hashed once; a mismatch names the first bad row in the order asked, as before.
+        A contiguous run is a view of the decoded chunks, verified, then copied in one piece; other
+        ascending rows are gathered straight into their slice of ``dest``; rows in any order go row
+        by row (large rows: twice as fast as a fancy-index copy) or by one fancy-index assignment
+        (small ones). Each distinct row is hashed once; a mismatch names the first bad row in the
+        order asked, as before.
         """
         C = self.specs[name].chunk_rows
         chunk_ids = np.unique(local // C)
@@ -414,12 +415,9 @@ class CacheReader:
         rows = local if every else np.searchsorted(chunk_ids, local // C) * C + local % C  # rows of ``data``
         row_nbytes = max(1, dest.dtype.itemsize * int(np.prod(dest.shape[1:], dtype=np.int64)))
         if isinstance(positions, slice) and (local.size == 1 or bool(np.all(local[1:] - local[:-1] == 1))):
-            first = int(rows[0])
-            block = max(1, _BLOCK_BYTES // row_nbytes)
-            for i in range(0, local.size, block):
-                view = data[first + i:first + min(i + block, local.size)]
-                self._verify_rows(name, shard, local[i:i + block], view)
-                dest[positions.start + i:positions.start + i + len(view)] = view
+            view = data[int(rows[0]):int(rows[0]) + local.size]
+            self._verify_rows(name, shard, local, view)
+            dest[positions] = view  # one bulk copy (faster than row by row or cache-sized blocks)
             return
         self._verify_at(name, shard, local, data, rows)
         if isinstance(positions, slice):
@@ -464,7 +462,6 @@ class CacheReader:
         return total
 
 
-_BLOCK_BYTES = 256 << 10  # contiguous rows: verified then copied in blocks of about this size (in L2)
 _ROW_LOOP_BYTES = 64 << 10  # rows in any order at least this large are copied one by one, no temporary
 
 
