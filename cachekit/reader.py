@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import xxhash
 import zarr
+from zarr.storage import LocalStore
 from pydantic import ValidationError
 
 from . import dtypes
@@ -254,7 +255,8 @@ class CacheReader:
         wanted = list(range(n_slots)) if chunks is None else list(chunks)
         okey = shard_key(name, len(layout.row_shape), shard)
         whole = None
-        if chunks is None or len(wanted) * 2 > n_slots:  # most of the shard: one request for the object
+        # Most of the shard, or a local file (mapping it reads nothing; ranged reads copy twice): the whole object.
+        if chunks is None or len(wanted) * 2 > n_slots or isinstance(self._store, LocalStore):
             whole = self.objects.get_mapped(okey)
             if whole is None:
                 whole = np.empty(0, np.uint8)

@@ -4,7 +4,8 @@ Each row set takes its own path through the reader (a contiguous run copied bloc
 ascending rows gathered into their slice of the output, rows in any order copied row by row or by
 one fancy-index assignment), so every kind of set is compared with slices of ``read_shard`` for
 arrays with large rows (past the block and row-loop sizes) and small ones, stored uncompressed
-(whole-shard views) and compressed (decoded chunks), read whole and chunk by chunk. A damaged row is
+(whole-shard views) and compressed (decoded chunks), from a local path (shard objects mapped
+whole) and a file:// URL (fsspec: partly wanted shards read chunk by chunk). A damaged row is
 named as before: the first bad row in the order asked.
 """
 
@@ -66,9 +67,12 @@ def shard_reference(r: CacheReader) -> dict[str, np.ndarray]:
     return {n: np.concatenate([sh[n] for sh in shards]) for n in r.array_names}
 
 
+@pytest.mark.parametrize("url", [False, True], ids=["path", "file-url"])
 @pytest.mark.parametrize("rows", ROW_SETS.values(), ids=ROW_SETS.keys())
-def test_read_indices_equal_slices_of_read_shard(cache, rows: list[int]) -> None:
+def test_read_indices_equal_slices_of_read_shard(cache, rows: list[int], url: bool) -> None:
+    """A local path maps whole shard objects; a file:// URL (fsspec) reads partly wanted shards chunk by chunk."""
     path, data = cache
+    path = f"file://{path}" if url else path
     r = CacheReader(str(path))
     want = shard_reference(r)
     for name in want:  # the reference itself is the data written
@@ -110,19 +114,21 @@ def damage_rows(path: Path, name: str, rows: list[int]) -> None:
     obj.write_bytes(bytes(raw))
 
 
+@pytest.mark.parametrize("url", [False, True], ids=["path", "file-url"])
 @pytest.mark.parametrize("rows, first_bad", [
     ([16, 17, 18, 19, 20, 21, 22, 23, 24], 18),  # contiguous: the lowest
     ([16, 18, 18, 23, 30], 18),                   # ascending with a repeat
     ([30, 23, 18, 16], 23),                       # any order: the first asked
     ([23, 0, 18, 23], 23),
 ])
-def test_damaged_row_is_named_in_the_order_asked(tmp_path: Path, rows: list[int], first_bad: int) -> None:
+def test_damaged_row_is_named_in_the_order_asked(tmp_path: Path, rows: list[int], first_bad: int, url: bool) -> None:
     data = make_data(np.random.default_rng(5))
     path = tmp_path / "c.zarr"
     write_cache(path, data, shard_rows=S, chunk_rows=CHUNKS)
     damage_rows(path, "inputs/image", [18, 23])
+    location = f"file://{path}" if url else str(path)
     with pytest.raises(ChecksumError) as e:
-        CacheReader(str(path)).read_indices(rows)
+        CacheReader(location).read_indices(rows)
     assert (e.value.array, e.value.shard, e.value.row) == ("inputs/image", 1, first_bad)
-    ok = CacheReader(str(path)).read_indices([31, 16, 17], ["inputs/image"])["inputs/image"]
+    ok = CacheReader(location).read_indices([31, 16, 17], ["inputs/image"])["inputs/image"]
     assert np.array_equal(ok, data["inputs/image"][[31, 16, 17]])  # the undamaged rows still read
