@@ -17,7 +17,6 @@ cheap to pickle before first use).
 from __future__ import annotations
 
 import json
-from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -25,24 +24,16 @@ import numpy as np
 import xxhash
 import zarr
 from zarr.storage import LocalStore
-from pydantic import ValidationError
 
 from . import dtypes
-from .errors import (
-    BackwardCompatibilityError,
-    CacheNotFoundError,
-    ChecksumError,
-    ForwardCompatibilityError,
-    IncompleteCacheError,
-    ManifestError,
-    UnknownArrayError,
-)
+from .errors import ChecksumError, IncompleteCacheError, UnknownArrayError
 from .fingerprint import row_digests, shard_fingerprint
-from .schemas import FORMAT_VERSION, MIN_FORMAT_VERSION, ArraySpec, Manifest
+from .manifest import parse_manifest, read_manifest
+from .schemas import ArraySpec
 from .shardio import ShardLayout, chunk_present, decode_chunk, fast_layout, parse_index
-from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, MANIFEST_KEY, ObjectStore, open_store, read_root_attributes, shard_key
+from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, ObjectStore, Prefetching, open_store, shard_key
 
-__all__ = ["CacheReader", "parse_manifest", "row_indices"]
+__all__ = ["CacheReader", "parse_manifest", "row_indices"]  # parse_manifest: cachekit.manifest's, kept here too
 
 
 def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", *, negative: bool = False) -> np.ndarray:
@@ -74,36 +65,6 @@ def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", 
     return np.where(flat < 0, flat + n, flat) if lo < 0 else flat
 
 
-def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
-    """Validate the root attributes' manifest: presence, format version, schema, self-digest."""
-    from .writer import manifest_digest
-
-    raw = attrs.get(MANIFEST_KEY)
-    if raw is None:
-        raise CacheNotFoundError(f"{location} is a Zarr group but not a cachekit cache (no '{MANIFEST_KEY}' manifest)")
-    version = raw.get("format_version") if isinstance(raw, dict) else None
-    if not isinstance(version, int):
-        raise ManifestError(f"{location}: manifest has no integer format_version")
-    if version > FORMAT_VERSION:
-        raise ForwardCompatibilityError(
-            f"{location} is cache format v{version}, newer than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): upgrade cachekit"
-        )
-    if version < MIN_FORMAT_VERSION:
-        raise BackwardCompatibilityError(
-            f"{location} is cache format v{version}, older than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): rebuild the cache"
-        )
-    try:
-        manifest = Manifest.model_validate(raw)
-    except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "manifest"
-        raise ManifestError(f"{location}: invalid manifest at {where}: {first['msg']} ({e.error_count()} problem(s))") from None
-    actual = manifest_digest(manifest)
-    if manifest.manifest_digest != actual:
-        raise ChecksumError(f"{location}: manifest does not match its digest", expected=manifest.manifest_digest, actual=actual)
-    return manifest
-
-
 class CacheReader:
     """A read-only view of one complete cache. See the module docstring."""
 
@@ -118,8 +79,10 @@ class CacheReader:
         self.location = str(location)
         self.verify = verify
         self._store = open_store(self.location, read_only=True, storage_options=storage_options)
+        # a store that downloads ahead and can fetch damaged shards again (remote), else None
+        self._fetcher: Prefetching | None = self._store if isinstance(self._store, Prefetching) else None
         self.objects = ObjectStore(self._store)
-        self.manifest = parse_manifest(read_root_attributes(self.objects, self.location), self.location)
+        self.manifest = read_manifest(self.objects, self.location)
         if self.manifest.status != "complete" and not allow_incomplete:
             done = len([k for k in self.objects.list_prefix(JOURNAL_PREFIX) if k.endswith(".json")])
             raise IncompleteCacheError(
@@ -174,8 +137,11 @@ class CacheReader:
 
     # -- metadata and digests ---------------------------------------------------------------------
 
-    def _check_metadata(self) -> None:
-        """Check every metadata document against the manifest and learn each array's shard layout."""
+    def check_metadata(self) -> None:
+        """Check every metadata document (each array's ``zarr.json``) against the manifest's digests
+        and learn each array's shard layout; a :class:`~cachekit.errors.ChecksumError` names the
+        first that is missing or differs. Done once per reader, on first read; ``verify`` calls it
+        up front to report metadata damage on its own."""
         if self._meta_checked:
             return
         arrays = [*self.specs, CHECKSUM_ARRAY]
@@ -204,7 +170,7 @@ class CacheReader:
         """The stored (rows, arrays) digests of ``shard``, verified against the manifest."""
         if shard in self._digests:
             return self._digests[shard]
-        self._check_metadata()
+        self.check_metadata()
         start, stop = self.shard_range(shard)
         digests = self._read_array_chunks(CHECKSUM_ARRAY, shard, None, check=False)[: stop - start]
         if self.verify and self.manifest.shards:
@@ -236,13 +202,21 @@ class CacheReader:
                 self._indices[key] = parse_index(tail, layout, array=name, shard=shard)
         return self._indices[key]
 
+    def decode_shard(self, name: str, shard: int) -> np.ndarray:
+        """Every row of ``shard`` of array ``name``, decoded but not checked against the row digests
+        (``verify`` recomputes and compares them itself, to report every damaged row). Damage below
+        the rows (a chunk outside its shard object, a chunk that does not decode) raises
+        :class:`~cachekit.errors.ChecksumError`."""
+        start, stop = self.shard_range(shard)
+        return self._read_array_chunks(self._names([name])[0], shard, None)[: stop - start]
+
     def _read_array_chunks(self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True) -> np.ndarray:
         """Rows of ``shard`` for the given chunk slots (None: all), decoded, as one array.
 
         The result holds ``len(chunks) * chunk_rows`` rows (or the whole shard's slots), in the order
         of ``chunks``; the caller trims rows past the end of the array.
         """
-        self._check_metadata()
+        self.check_metadata()
         layout = self._layouts[name]
         start, stop = self.shard_range(shard)
         if layout is None:  # unrecognised codec chain: zarr-python reads it
@@ -315,15 +289,14 @@ class CacheReader:
         the background, each checked as it arrives and every row verified when read as always; local
         and fsspec stores ignore the hint.
         """
-        fetch = getattr(self._store, "prefetch", None)
-        if fetch is None:
+        if self._fetcher is None:
             return
         names = self._names(names)
         keys: list[str] = []
         for s in shards:
             self.shard_range(s)
             keys += self._object_keys(s, names)[0 if self.verify and s not in self._digests else 1:]
-        fetch(keys)
+        self._fetcher.prefetch(keys)
 
     def _refetching(self, read: Callable[[], dict[str, Any]]) -> dict[str, Any]:
         """``read()``; where the store can fetch again (remote), a shard whose bytes fail a check is
@@ -331,12 +304,13 @@ class CacheReader:
 
         Errors the store raised after its own retries (they carry ``attempts``) are final at once.
         """
-        attempts = getattr(self._store, "refetch_attempts", 1)
+        fetcher = self._fetcher
+        attempts = 1 if fetcher is None else fetcher.refetch_attempts
         for attempt in range(1, attempts + 1):
             try:
                 return read()
             except ChecksumError as e:
-                if e.shard is None or hasattr(e, "attempts"):
+                if e.shard is None or hasattr(e, "attempts") or fetcher is None:
                     raise
                 if attempt == attempts:
                     if attempts == 1:
@@ -347,7 +321,7 @@ class CacheReader:
                 for name in [*self.specs, CHECKSUM_ARRAY]:
                     self._indices.pop((name, e.shard), None)
                 self._digests.pop(e.shard, None)
-                self._store.refetch(self._object_keys(e.shard, self.specs), attempt)  # type: ignore[attr-defined]
+                fetcher.refetch(self._object_keys(e.shard, self.specs), attempt)
         raise AssertionError("unreachable")
 
     # -- public reads -----------------------------------------------------------------------------

@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .tasks import COLOR_NAMES, TASKS  # the instructions (and target names), shared with the teachers' presets
+
 if TYPE_CHECKING:  # lerobot (and torch) are imported lazily: ToyEnv itself needs numpy only
     from lerobot.datasets import LeRobotDataset
 
@@ -53,8 +55,6 @@ __all__ = [
     "toy_features",
 ]
 
-#: Target colour names, in task-index order.
-COLOR_NAMES: tuple[str, ...] = ("red", "green", "blue", "yellow")
 #: RGB colour of each target, keyed by name.
 COLORS: dict[str, tuple[int, int, int]] = {
     "red": (220, 40, 40),
@@ -62,8 +62,6 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "blue": (50, 90, 230),
     "yellow": (230, 210, 40),
 }
-#: The four language instructions; task index ``i`` names target ``COLOR_NAMES[i]``.
-TASKS: tuple[str, ...] = tuple(f"move to the {name} target" for name in COLOR_NAMES)
 
 IMAGE_KEY = "observation.images.image"
 WRIST_IMAGE_KEY = "observation.images.wrist_image"
@@ -112,10 +110,9 @@ class ToyEnv:
       (outside the arena is black).
     * ``"state"``: float32 ``(8,)`` = ``[x, y, ox, oy, gripper, 0, 0, 0]``, where ``(ox, oy)`` is the
       offset from the end effector to the named target (world units) and ``gripper`` is -1 (open) or
-      +1 (closed). The offset stands in for perception: the demo's teachers are too small to learn
-      to find the named disc in the frames within minutes on two CPU cores, and the velocity this
-      entry held before let them copy the last step instead (low offline error, no closed-loop
-      success: docs/performance.md, "The paper in miniature"). The frames still show everything.
+      +1 (closed). The offset stands in for perception the demo's tiny teachers cannot learn in
+      minutes on two CPU cores (the velocity held here before let them copy the last step instead:
+      docs/performance.md, "The paper in miniature"). The frames still show everything.
 
     An action is float32 ``(7,)`` = ``[dx, dy, 0, 0, 0, 0, gripper]``; ``dx, dy`` are clipped to
     ``[-0.1, 0.1]``, the position to the arena, and the gripper closes when ``action[6] > 0``.

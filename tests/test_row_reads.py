@@ -102,7 +102,7 @@ def test_read_rows_is_a_copy(cache) -> None:
 def damage_rows(path: Path, name: str, rows: list[int]) -> None:
     """Flip one byte of each of ``rows`` (shard 1, uncompressed) in the stored shard object."""
     r = CacheReader(str(path))
-    r._check_metadata()
+    r.check_metadata()
     layout = r._layouts[name]
     index = r._shard_index(name, 1, layout)
     obj = path / shard_key(name, len(layout.row_shape), 1)
