@@ -23,8 +23,8 @@ What it measures
     same round (paired, so outside load on this shared machine hits both alike).
 
 How to run
-    PYTHONPATH=$PWD /work/main/.venv/bin/python tools/bench/rows.py                 # ~2 min
-    PYTHONPATH=$PWD /work/main/.venv/bin/python tools/bench/rows.py --rows 512 --rounds 3 --variants none
+    ./dev bench rows            # ~2 min
+    ./dev bench rows --rows 512 --rounds 3 --variants none
 """
 
 from __future__ import annotations
