@@ -29,7 +29,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(a.out, fresh=a.fresh, family=a.family, seed=a.seed, episodes=a.episodes, teacher_steps=a.teacher_steps,
                     ratios=tuple(parse_ratios(a.ratios)), criteria=tuple(c.strip() for c in a.criteria.split(",") if c.strip()),
                     recovery_seeds=tuple(int(k) for k in a.recovery_seeds.split(",")), recovery_steps=a.recovery_steps,
-                    rollout_episodes=a.rollout_episodes, variants=a.variants, progress=not a.quiet)
+                    rollout_episodes=a.rollout_episodes, variants=a.variants, workers=a.workers, progress=not a.quiet)
 
 
 # -- closed loop: rollout, stats, bench-latency (cachekit.loop) ------------------------------------
@@ -221,6 +221,8 @@ def add_model_commands(sub: Any) -> None:
     m.add_argument("--recovery-steps", type=int, default=150, help="recovery steps (batch 8) per student and objective (default 150)")
     m.add_argument("--rollout-episodes", type=int, default=12, help="closed-loop initial states per model (default 12; x variants episodes)")
     m.add_argument("--variants", type=int, default=2, help="target colours per initial state (default 2: clustered pairs)")
+    m.add_argument("--workers", type=int, default=2, help="processes for the recovery runs (default 2, this machine's cores; "
+                                                          "1: in this process); the results do not depend on it")
     m.add_argument("--quiet", action="store_true", help="no progress bars")
     m.set_defaults(func=cmd_demo)
     _loop_parsers(sub)

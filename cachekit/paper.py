@@ -71,6 +71,7 @@ class PaperOptions:
     fresh: bool = False
     progress: bool = True
     verify: bool = True  #: verify + recompute the teacher cache bitwise (the original demo's check)
+    workers: int = 2  #: processes for the independent recovery runs (2: this machine's cores; 1: in this process)
 
     def problems(self) -> list[str]:
         """Every invalid value."""
@@ -78,7 +79,7 @@ class PaperOptions:
         if self.family not in ("oft", "cogact"):
             out.append(f"--family must be oft or cogact, got {self.family!r}")
         for name in ("episodes", "heldout_episodes", "teacher_steps", "batch_size", "recovery_steps", "calib", "rollout_episodes",
-                     "variants"):
+                     "variants", "workers"):
             if int(getattr(self, name)) < 1:
                 out.append(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if not self.ratios or any(not 0 < r < 1 for r in self.ratios):
@@ -149,6 +150,20 @@ def _recover(cache: Path, student: Path, objective: str, out: Path, *, steps: in
         recover(RecoverConfig(cache=str(cache), student=str(student), objective=objective, out=str(out), steps=steps, lr=lr,
                               batch_size=batch_size, seed=seed, full_finetune=full, merge=True, progress=progress), log=lambda s: None)
     return final
+
+
+def _recover_all(jobs: dict[Any, tuple[Path, Path, str, Path]], o: PaperOptions) -> dict[Any, Path]:
+    """Every recovery run of the grid; independent runs (each seeded, one CPU thread) go to ``o.workers``
+    spawned processes, so the result does not depend on how many there are."""
+    kw = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False)
+    if o.workers <= 1 or len(jobs) <= 1:
+        return {key: _recover(*job, seed=key[2], progress=o.progress, **kw) for key, job in jobs.items()}
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=o.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {key: pool.submit(_recover, *job, seed=key[2], progress=False, **kw) for key, job in jobs.items()}
+        return {key: f.result() for key, f in futures.items()}
 
 
 def _rollout(model: str, cache: Path, out: Path, o: PaperOptions) -> Any:
@@ -225,11 +240,12 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
                 rec = json.loads((d / "pruning.json").read_text())
                 students[(c, r)] = {"dir": d, "effective": rec["effective_reduction"]}
                 log(f"{c} {r:.0%}: effective reduction {rec['effective_reduction']:.1%}")
-    with stage(f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {list(o.recovery_seeds)}"):
+    with stage(f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {list(o.recovery_seeds)}, {o.workers} process(es)"):
+        jobs = {((c, r), obj, k): (cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}")
+                for (c, r), s in students.items() for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
+        finals = _recover_all(jobs, o)
         for (c, r), s in students.items():
-            s["runs"] = {(obj, k): _recover(cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}", steps=o.recovery_steps,
-                                            lr=o.recovery_lr, batch_size=o.batch_size, seed=k, full=False, progress=o.progress)
-                         for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
+            s["runs"] = {(obj, k): finals[((c, r), obj, k)] for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
     with stage("offline evaluation on held-out episodes"):
         offline = {"teacher": evaluate(str(heldout), str(trained))}
         for (c, r), s in students.items():
