@@ -19,8 +19,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..files import atomic_write
 from .policy import Policy
 
 __all__ = ["ENVS", "Outcome", "RolloutReport", "initial_state_seed", "make_env", "read_outcomes", "rollout", "write_outcomes"]
@@ -170,17 +169,6 @@ def rollout(policy: Policy, *, env: str = "toy", episodes: int = 50, variants: i
     return report
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_outcomes(report: RolloutReport, out: str | Path) -> tuple[Path, Path]:
     """Write ``OUT.json`` and ``OUT.csv`` (``out`` with or without either suffix); returns both paths."""
     out = Path(out)
@@ -192,8 +180,8 @@ def write_outcomes(report: RolloutReport, out: str | Path) -> tuple[Path, Path]:
     w.writeheader()
     for o in report.outcomes:
         w.writerow({**asdict(o), "success": int(o.success)})
-    _atomic_text(cs, buf.getvalue())
-    _atomic_text(js, json.dumps(report.to_json(), indent=1) + "\n")
+    atomic_write(cs, buf.getvalue())
+    atomic_write(js, json.dumps(report.to_json(), indent=1) + "\n")
     return js, cs
 
 

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..files import atomic_write
 
 __all__ = ["latest_checkpoint", "load_checkpoint", "rng_state", "save_checkpoint", "save_final", "set_rng_state", "write_json"]
 
@@ -47,11 +48,8 @@ CKPT_DIR = "checkpoints"
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically (temp file + os.replace)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, default=str)
-    os.replace(tmp, path)
+    """Write JSON atomically (:func:`cachekit.files.atomic_write`)."""
+    atomic_write(path, json.dumps(obj, indent=2, default=str))
 
 
 def rng_state() -> dict[str, Any]:

@@ -13,8 +13,6 @@ xxh3-128 over the safetensors bytes, streamed; a preset's digest is that of the 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +20,7 @@ import xxhash
 from torch import nn
 
 from ..errors import TeacherError
+from ..files import atomic_write
 
 if TYPE_CHECKING:
     from .prismatic import PrismaticTeacher
@@ -82,17 +81,6 @@ def apply_adapter(model: nn.Module, directory: Path) -> nn.Module:
     return model
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite: bool = False) -> Path:
     """Write ``teacher`` as an HF-style checkpoint directory; ``config.json`` is written last (it marks completeness)."""
     d = Path(directory)
@@ -100,9 +88,9 @@ def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite:
         raise TeacherError(f"cannot save teacher to {d}: the directory is not empty (pass overwrite=True)")
     d.mkdir(parents=True, exist_ok=True)
     data = state_dict_bytes(teacher.model)
-    _atomic_write(d / WEIGHTS_FILE, data)
+    atomic_write(d / WEIGHTS_FILE, data)
     teacher.tokenizer.save_pretrained(str(d))
-    _atomic_write(d / CONFIG_FILE, json.dumps(teacher.config.model_dump(mode="json"), indent=2).encode())
+    atomic_write(d / CONFIG_FILE, json.dumps(teacher.config.model_dump(mode="json"), indent=2).encode())
     return d
 
 

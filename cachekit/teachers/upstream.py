@@ -20,6 +20,7 @@ name), so two builds from the same download are the same teacher.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,7 +132,7 @@ class KeyMapping:
         return {"mapped": len(self.mapped), "mapped_per_file": per_file, "ignored": dict(sorted(self.ignored.items()))}
 
 
-class UpstreamWeights:
+class UpstreamWeights(ABC):
     """Mixin for a :class:`~cachekit.teachers.prismatic.PrismaticTeacher` whose weights are upstream files.
 
     Subclasses set ``layout``, ``mapping``, ``weight_files`` (relative names) and ``_reader`` (file -> a
@@ -145,8 +146,9 @@ class UpstreamWeights:
     checkpoint: Path | None
     device: torch.device
 
+    @abstractmethod
     def _readers(self) -> dict[str, Callable[[str], torch.Tensor]]:
-        raise NotImplementedError
+        """Weight file (relative name) -> a function reading one of its keys as a tensor."""
 
     def _load_model(self) -> nn.Module:
         from safetensors import safe_open
