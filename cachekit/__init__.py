@@ -10,10 +10,10 @@ from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-from . import dtypes as _dtypes  # noqa: E402,F401  (registers bfloat16 with zarr-python)
-from .errors import CachekitError  # noqa: E402
-from .reader import CacheReader  # noqa: E402
-from .writer import CacheWriter  # noqa: E402
+from . import dtypes as _dtypes  # noqa: F401  (registers bfloat16 with zarr-python)
+from .errors import CachekitError
+from .reader import CacheReader
+from .writer import CacheWriter
 
 if TYPE_CHECKING:
     from .dataset import CacheDataset

@@ -13,26 +13,30 @@ Run under ``torchrun --nproc-per-node N -m cachekit build ...`` to split the sha
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 import xxhash
+from pydantic import Field, field_validator, model_validator
 from tqdm import tqdm
 
 from . import __version__
+from .codecs import choose_codec, parse_codec
+from .compat import shutdown_workers, zarr_drain
 from .determinism import deterministic
 from .dtypes import to_numpy
 from .errors import CachekitError, ConfigError, DatasetError, ResumeMismatchError, StorageError
 from .fingerprint import digest_json
 from .manifest import read_manifest
-from .schemas import ArraySpec, BuildConfig, DatasetProvenance, Manifest, Provenance
+from .options import Options
+from .schemas import ArraySpec, BuildConfig, CodecChoice, DatasetProvenance, Manifest, Provenance
 from .source import PreparedRows, Source, collate_rows, open_source
 from .store import ObjectStore, format_bytes, free_bytes, is_url, open_store, storage_error
 from .teachers import load_teacher
@@ -40,7 +44,7 @@ from .teachers.base import Teacher
 from .workers import WorkerInit
 from .writer import CacheWriter, remove_leftovers, row_bytes
 
-__all__ = ["BuildOptions", "INDEX_ARRAYS", "build", "resolve_arrays"]
+__all__ = ["AUTO_SAMPLE_ROWS", "BuildOptions", "INDEX_ARRAYS", "build", "choose_codecs", "resolve_arrays"]
 
 INDEX_ARRAYS = (
     ("index/episode_index", "episode of the row"),
@@ -51,31 +55,85 @@ INDEX_ARRAYS = (
 #: Arrays whose rows are smaller than this get one chunk per shard: tiny chunks cost more in index
 #: entries and decode calls than random access saves.
 SMALL_ROW_BYTES = 16 * 1024
+#: Rows ``auto`` measures its candidates on: the first rows of the first shard (whole chunks).
+AUTO_SAMPLE_ROWS = 32
 
 
-@dataclass
-class BuildOptions:
-    """Everything ``cachekit build`` takes; the CLI flags map one to one."""
+class BuildOptions(Options):
+    """Everything ``cachekit build`` takes; errors name each field by its CLI flag.
+
+    Construction checks every field at once (:class:`~cachekit.errors.ConfigError` naming each bad
+    flag); the dataset, teacher and output are checked by :func:`build` before anything is written."""
+
+    _flag_names = True
+    _flags: ClassVar[dict[str, str]] = {
+        "key_overrides": "--map",
+        "codecs": "--codec",
+        "progress": "--quiet",
+        "teacher_options": "--unnorm-key/--tokenizer/--no-ema/--rotate-180/--jpeg-quality",
+        "storage_options": "--storage-option",
+    }
 
     dataset: str
+    """LeRobot dataset: a local root, or a repo id resolved under ``root``."""
     teacher: str
+    """Checkpoint directory, preset or synthetic teacher name."""
     out: str
+    """Cache location: a path or fsspec URL."""
     root: str | None = None
+    """Local root of the dataset when ``dataset`` is a repo id."""
     resume: bool = False
-    batch_size: int = 8
-    shard_rows: int = 256
-    chunk_rows: int = 16
-    key_overrides: dict[str, str] = field(default_factory=dict)
+    """Continue an interrupted build at ``out``."""
+    batch_size: int = Field(8, gt=0)
+    """Teacher batch size; part of the build's identity."""
+    shard_rows: int = Field(256, gt=0)
+    """Rows per shard, the unit of commit, resume and transfer."""
+    chunk_rows: int = Field(16, gt=0)
+    """Rows per chunk of large arrays; ``shard_rows`` must be a multiple of it."""
+    key_overrides: dict[str, str] = Field(default_factory=dict)
+    """Dataset key per role (``primary``, ``wrist``, ``state``, ``action``)."""
     episodes: list[int] | None = None
-    num_workers: int = 2
+    """Episodes to use (None: all)."""
+    num_workers: int = Field(2, ge=0)
+    """DataLoader worker processes decoding frames (0: in the build process)."""
     progress: bool = True
+    """Show a progress bar (rank 0)."""
     video_backend: str | None = None
-    #: Teacher loading options (``unnorm_key``, ``tokenizer``, ``ema``), passed to :func:`load_teacher`.
-    teacher_options: dict[str, Any] = field(default_factory=dict)
+    """lerobot's video decoder (None: torchcodec when a system FFmpeg is found, else pyav)."""
+    teacher_options: dict[str, Any] = Field(default_factory=dict)
+    """Teacher loading options (``unnorm_key``, ``tokenizer``, ``ema``), passed to :func:`load_teacher`."""
+    storage_options: dict[str, Any] = Field(default_factory=dict)
+    """Options of the output's store: fsspec's for ``s3://`` and other URLs (``endpoint_url``, ``key``, ...)."""
+    codecs: dict[str, str] = Field(default_factory=dict)
+    """Array name -> codec (``NAME[:LEVEL[:SHUFFLE]]``, e.g. ``none``, ``auto``, ``zstd:3``), overriding the
+    teacher's declaration (``--codec ARRAY=NAME``)."""
+
+    @field_validator("codecs")
+    @classmethod
+    def _codec_names(cls, codecs: dict[str, str]) -> dict[str, str]:
+        # the spelling is checked with the other fields; which arrays exist is the teacher's (resolve_arrays)
+        bad = []
+        for array, text in codecs.items():
+            try:
+                parse_codec(text)
+            except ConfigError as e:
+                bad.append(f"--codec {array}={text}: {e}")
+        if bad:
+            raise ValueError("; ".join(bad))
+        return codecs
+
+    @model_validator(mode="after")
+    def _whole_chunks(self) -> BuildOptions:
+        if self.shard_rows % self.chunk_rows:
+            raise ValueError(f"--shard-rows {self.shard_rows} must be a multiple of --chunk-rows {self.chunk_rows}")
+        return self
 
 
-def resolve_arrays(teacher: Teacher, shard_rows: int, chunk_rows: int) -> list[ArraySpec]:
-    """The cache's arrays: the teacher's declarations plus the index arrays, with chunking applied."""
+def resolve_arrays(
+    teacher: Teacher, shard_rows: int, chunk_rows: int, codecs: dict[str, str] | None = None
+) -> list[ArraySpec]:
+    """The cache's arrays: the teacher's declarations plus the index arrays, with chunking applied
+    and the ``codecs`` overrides (array name -> ``NAME[:LEVEL[:SHUFFLE]]``); ``auto`` stays unresolved."""
     problems = []
     if shard_rows <= 0 or chunk_rows <= 0:
         problems.append(f"--shard-rows ({shard_rows}) and --chunk-rows ({chunk_rows}) must be positive")
@@ -85,12 +143,56 @@ def resolve_arrays(teacher: Teacher, shard_rows: int, chunk_rows: int) -> list[A
         raise ConfigError(problems)
     from .dtypes import numpy_dtype
 
-    specs = list(teacher.spec.arrays) + [ArraySpec(name=n, dtype="int64", row_shape=(), chunk_rows=1, description=d) for n, d in INDEX_ARRAYS]
+    specs = list(teacher.spec.arrays) + [
+        ArraySpec(name=n, dtype="int64", row_shape=(), chunk_rows=1, description=d) for n, d in INDEX_ARRAYS
+    ]
+    unknown = sorted(set(codecs or {}) - {s.name for s in specs})
+    if unknown:
+        raise ConfigError(f"--codec names {unknown}, not arrays of this cache ({', '.join(s.name for s in specs)})")
+    wanted = {name: parse_codec(text) for name, text in (codecs or {}).items()}
     out = []
     for s in specs:
         row_bytes = int(np.prod(s.row_shape, dtype=np.int64)) * numpy_dtype(s.dtype).itemsize
-        out.append(s.model_copy(update={"chunk_rows": chunk_rows if row_bytes >= SMALL_ROW_BYTES else shard_rows}))
+        out.append(
+            s.model_copy(
+                update={
+                    "chunk_rows": chunk_rows if row_bytes >= SMALL_ROW_BYTES else shard_rows,
+                    "codec": wanted.get(s.name, s.codec),
+                }
+            )
+        )
     return out
+
+
+def choose_codecs(
+    arrays: list[ArraySpec],
+    source: Source,
+    teacher: Teacher,
+    shard_rows: int,
+    batch_size: int,
+    sample: dict[str, np.ndarray] | None = None,
+) -> tuple[list[ArraySpec], dict[str, CodecChoice]]:
+    """Resolve every ``auto`` codec (:func:`cachekit.codecs.choose_codec`) on the first
+    :data:`AUTO_SAMPLE_ROWS` rows of the first shard (whole chunks), prepared as the build prepares
+    them; the teacher runs on them only when an ``auto`` array is one of its outputs. Returns the
+    arrays with the chosen codecs and the choices, for the manifest; the prepared rows (collated,
+    rows ``0..n-1``) are left in ``sample`` when given, so the build need not decode them again."""
+    auto = [a for a in arrays if a.codec.name == "auto"]
+    if not auto:
+        return arrays, {}
+    n = min(source.rows, shard_rows, max(AUTO_SAMPLE_ROWS, *(a.chunk_rows for a in auto)))
+    prepared = PreparedRows(source, teacher)
+    batch = collate_rows([prepared[i] for i in range(n)])
+    if any(a.name not in batch for a in auto):  # an output of the teacher: run it on the sample
+        tensors = {k: torch.from_numpy(v) for k, v in batch.items() if k.startswith("inputs/")}
+        outs = [
+            teacher.forward({k: t[b : b + batch_size] for k, t in tensors.items()}) for b in range(0, n, batch_size)
+        ]
+        batch.update({k: np.concatenate([to_numpy(o[k]) for o in outs]) for k in outs[0]})
+    choices = {a.name: choose_codec(batch[a.name], a.chunk_rows) for a in auto}
+    if sample is not None:
+        sample.update(batch)
+    return [a.model_copy(update={"codec": choices[a.name].chosen}) if a.name in choices else a for a in arrays], choices
 
 
 def _software() -> dict[str, str]:
@@ -111,9 +213,13 @@ def _identity(m: Manifest) -> dict[str, Any]:
     """What must match for ``--resume`` to continue a build (everything that decides content)."""
     p = m.provenance
     return {
-        "rows": m.rows, "shard_rows": m.shard_rows, "arrays": [a.model_dump(mode="json") for a in m.arrays],
+        "rows": m.rows,
+        "shard_rows": m.shard_rows,
+        "arrays": [a.model_dump(mode="json") for a in m.arrays],
         "dataset": p.dataset.model_dump(mode="json", exclude={"source_digest"}),
-        "teacher": p.teacher.model_dump(mode="json"), "preprocessing": p.preprocessing, "batch_size": p.build.batch_size,
+        "teacher": p.teacher.model_dump(mode="json"),
+        "preprocessing": p.preprocessing,
+        "batch_size": p.build.batch_size,
     }
 
 
@@ -155,37 +261,72 @@ def build(opts: BuildOptions, *, log: Callable[[str], None] = print) -> Manifest
     try:
         with contextlib.ExitStack() as scope:  # the determinism settings end with the build
             return _build(opts, log, scope)
+    except StorageError:
+        _tidy(opts)
+        raise
     except CachekitError:
         raise
     except OSError as e:
         if not e.errno or isinstance(e, FileNotFoundError | NotADirectoryError | IsADirectoryError | FileExistsError):
             raise  # a path that is not there or not what it should be: the input's problem (exit 2)
+        _tidy(opts)
         raise storage_error(e, opts.out) from e
+
+
+def _tidy(opts: BuildOptions) -> None:
+    """After a storage failure (disk full): let zarr's writes still in flight end, then delete the
+    torn temporary files (``*.partial``) they and the failed write left. Committed shards and the
+    journal stay for ``--resume``; a failure here leaves the tidying to that resume. One process only:
+    under torchrun another rank's temporary file may be a write still in flight."""
+    if int(os.environ.get("WORLD_SIZE", "1")) != 1:
+        return
+    with contextlib.suppress(Exception):
+        zarr_drain()
+        if not is_url(opts.out) and os.path.isdir(opts.out):
+            remove_leftovers(ObjectStore(open_store(opts.out, read_only=False)), journal=False)
 
 
 def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.ExitStack) -> Manifest | None:
     rank, world, barrier = _dist()
-    if opts.batch_size <= 0:
-        raise ConfigError(f"--batch-size must be positive, got {opts.batch_size}")
-    if opts.num_workers < 0:
-        raise ConfigError(f"--num-workers must be >= 0, got {opts.num_workers}")
     teacher = load_teacher(opts.teacher, **opts.teacher_options)
-    source = open_source(opts.dataset, teacher, root=opts.root, key_overrides=opts.key_overrides, episodes=opts.episodes,
-                         video_backend=opts.video_backend)
+    source = open_source(
+        opts.dataset,
+        teacher,
+        root=opts.root,
+        key_overrides=opts.key_overrides,
+        episodes=opts.episodes,
+        video_backend=opts.video_backend,
+    )
     teacher.bind(source.role_stats())
     teacher.check_tasks(source.tasks)
-    arrays = resolve_arrays(teacher, opts.shard_rows, opts.chunk_rows)
+    arrays = resolve_arrays(teacher, opts.shard_rows, opts.chunk_rows, opts.codecs)
     determinism = scope.enter_context(deterministic())  # from here to the end of the build (see cachekit.determinism)
     provenance = Provenance(
-        dataset=DatasetProvenance(repo_id=source.repo_id, root=source.root, revision=source.revision,
-                                  codebase_version=str(source.info.get("codebase_version")), fps=source.fps, episodes=source.episodes,
-                                  total_frames=source.rows, key_map=source.key_map, action_horizon=source.action_horizon),
-        teacher=teacher.provenance(), preprocessing=teacher.preprocessing_config(),
-        build=BuildConfig(shard_rows=opts.shard_rows, batch_size=opts.batch_size, num_workers=opts.num_workers,
-                          world_size=world, deterministic=determinism),
-        software=_software(), created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        dataset=DatasetProvenance(
+            repo_id=source.repo_id,
+            root=source.root,
+            revision=source.revision,
+            codebase_version=str(source.info.get("codebase_version")),
+            fps=source.fps,
+            episodes=source.episodes,
+            total_frames=source.rows,
+            key_map=source.key_map,
+            action_horizon=source.action_horizon,
+        ),
+        teacher=teacher.provenance(),
+        preprocessing=teacher.preprocessing_config(),
+        build=BuildConfig(
+            shard_rows=opts.shard_rows,
+            batch_size=opts.batch_size,
+            num_workers=opts.num_workers,
+            world_size=world,
+            deterministic=determinism,
+        ),
+        software=_software(),
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
-    done = _create_or_check(opts, arrays, source, provenance, log) if rank == 0 else None
+    sample: dict[str, np.ndarray] = {}  # rows auto measured on (rank 0, fresh builds): fed to the teacher as decoded
+    done = _create_or_check(opts, arrays, source, teacher, provenance, log, sample) if rank == 0 else None
     if world > 1:
         import torch.distributed as dist
 
@@ -195,10 +336,10 @@ def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.Exi
             return done
     elif done is not None:
         return done
-    writer = CacheWriter.open(opts.out)
+    writer = CacheWriter.open(opts.out, storage_options=opts.storage_options)
     pending = [s for s in writer.pending_shards() if s % world == rank]
     try:
-        _run(writer, source, teacher, pending, opts, rank)
+        _run(writer, source, teacher, pending, opts, rank, sample)
     finally:
         writer.close()
     barrier()
@@ -208,26 +349,54 @@ def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.Exi
     return manifest
 
 
-def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source, provenance: Provenance,
-                     log: Callable[[str], None]) -> Manifest | None:
-    """Create the store, or check that ``--resume`` may continue it. Returns its manifest if already complete."""
-    store = ObjectStore(open_store(opts.out, read_only=True)) if os.path.exists(opts.out) or "://" in opts.out else None
+def _create_or_check(
+    opts: BuildOptions,
+    arrays: list[ArraySpec],
+    source: Source,
+    teacher: Teacher,
+    provenance: Provenance,
+    log: Callable[[str], None],
+    sample: dict[str, np.ndarray],
+) -> Manifest | None:
+    """Create the store, or check that ``--resume`` may continue it. Returns its manifest if already
+    complete. A fresh build's ``auto`` codecs are chosen here; the rows prepared for it go to ``sample``."""
+    store = (
+        ObjectStore(open_store(opts.out, read_only=True, storage_options=opts.storage_options))
+        if os.path.exists(opts.out) or "://" in opts.out
+        else None
+    )
     exists = store is not None and not store.is_empty()
-    if exists and opts.resume:
+    if store is not None and exists and opts.resume:
         old = read_manifest(store, opts.out)
-        new = Manifest(format=old.format, format_version=old.format_version, status="building", rows=source.rows,
-                       shard_rows=opts.shard_rows, arrays=arrays, provenance=provenance)
+        arrays = _resumed_codecs(arrays, old, opts.out)
+        new = Manifest(
+            format=old.format,
+            format_version=old.format_version,
+            status="building",
+            rows=source.rows,
+            shard_rows=opts.shard_rows,
+            arrays=arrays,
+            provenance=provenance,
+        )
         differ = _diff_keys(_identity(new), _identity(old))
         if differ:
-            raise ResumeMismatchError(f"cannot resume {opts.out}: it was built with other {', '.join(differ)} "
-                                      "(rerun with the original settings, or build into a new path)")
+            raise ResumeMismatchError(
+                f"cannot resume {opts.out}: it was built with other {', '.join(differ)} "
+                "(rerun with the original settings, or build into a new path)"
+            )
         if old.status == "complete":
             # killed after sealing but before the journal was removed, or with a torn write left: tidy up
-            removed = remove_leftovers(ObjectStore(open_store(opts.out, read_only=False)), journal=True)
-            tidy = f"; removed {len(removed)} leftover object(s) of the build ({', '.join(removed[:3])})" if removed else ""
+            removed = remove_leftovers(
+                ObjectStore(open_store(opts.out, read_only=False, storage_options=opts.storage_options)), journal=True
+            )
+            tidy = (
+                f"; removed {len(removed)} leftover object(s) of the build ({', '.join(removed[:3])})"
+                if removed
+                else ""
+            )
             log(f"{opts.out} is already complete (fingerprint {old.fingerprint}); nothing to do{tidy}")
             return old
-        writer = CacheWriter.open(opts.out, repair=True)
+        writer = CacheWriter.open(opts.out, repair=True, storage_options=opts.storage_options)
         try:
             pending = writer.pending_shards()
             _check_space(opts.out, writer.pending_bytes())
@@ -236,8 +405,36 @@ def _create_or_check(opts: BuildOptions, arrays: list[ArraySpec], source: Source
         log(f"resuming {opts.out}: {old.num_shards - len(pending)} of {old.num_shards} shards already committed")
         return None
     _check_space(opts.out, source.rows * row_bytes(arrays))
-    CacheWriter.create(opts.out, arrays=arrays, rows=source.rows, shard_rows=opts.shard_rows, provenance=provenance).close()
+    arrays, choices = choose_codecs(arrays, source, teacher, opts.shard_rows, opts.batch_size, sample)
+    # what auto chose is recorded in the manifest (codec_choices) and printed by the CLI's summary
+    CacheWriter.create(
+        opts.out,
+        arrays=arrays,
+        rows=source.rows,
+        shard_rows=opts.shard_rows,
+        provenance=provenance,
+        storage_options=opts.storage_options,
+        codec_choices=choices,
+    ).close()
     return None
+
+
+def _resumed_codecs(arrays: list[ArraySpec], old: Manifest, out: str) -> list[ArraySpec]:
+    """The arrays a resumed build continues with: an ``auto`` codec is the one the interrupted build
+    chose (its manifest records the choice before any shard is written), never decided again."""
+    resolved = []
+    for a in arrays:
+        if a.codec.name == "auto":
+            choice = old.codec_choices.get(a.name)
+            if choice is None:
+                stored = next((o.codec.name for o in old.arrays if o.name == a.name), "none")
+                raise ResumeMismatchError(
+                    f"cannot resume {out}: it stores {a.name} with codec {stored}, chosen by hand, "
+                    f"not by auto (rerun with --codec {a.name}={stored})"
+                )
+            a = a.model_copy(update={"codec": choice.chosen})
+        resolved.append(a)
+    return resolved
 
 
 def _check_space(out: str, needed: int) -> None:
@@ -251,8 +448,10 @@ def _check_space(out: str, needed: int) -> None:
         return
     free = free_bytes(out)
     if free is not None and free < needed:
-        raise StorageError(f"not enough space for {out}: {format_bytes(free)} free there, the build needs up to "
-                           f"{format_bytes(needed)} (its logical size; compression only lowers it)")
+        raise StorageError(
+            f"not enough space for {out}: {format_bytes(free)} free there, the build needs up to "
+            f"{format_bytes(needed)} (its logical size; compression only lowers it)"
+        )
 
 
 def _one_line(e: DatasetError) -> str:
@@ -263,16 +462,39 @@ def _one_line(e: DatasetError) -> str:
         return text
     last = text.splitlines()[-1]
     prefix = f"{type(e).__module__}.{type(e).__name__}: "
-    return last[len(prefix):] if last.startswith(prefix) else last
+    return last[len(prefix) :] if last.startswith(prefix) else last
 
 
-def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int], opts: BuildOptions, rank: int) -> None:
+def _run(
+    writer: CacheWriter,
+    source: Source,
+    teacher: Teacher,
+    shards: list[int],
+    opts: BuildOptions,
+    rank: int,
+    sample: dict[str, np.ndarray] | None = None,
+) -> None:
     if not shards:
         return
     plan = _batches(shards, writer.manifest.shard_rows, writer.manifest.rows, opts.batch_size)
+    # The leading batches that lie inside ``sample`` (rows 0..n-1, prepared already to choose codecs)
+    # are cut from it: the same arrays collate_rows would build, without decoding the rows twice.
+    n = len(next(iter(sample.values()))) if sample else 0
+    ready = 0
+    while (
+        ready < len(plan)
+        and plan[ready][1][-1] < n
+        and plan[ready][1][0] == (plan[ready - 1][1][-1] + 1 if ready else 0)
+    ):
+        ready += 1
+    cut = [{k: v[idx[0] : idx[-1] + 1] for k, v in (sample or {}).items()} for _, idx in plan[:ready]]
     loader = torch.utils.data.DataLoader(
-        PreparedRows(source, teacher), batch_sampler=[idx for _, idx in plan], num_workers=opts.num_workers,
-        collate_fn=collate_rows, prefetch_factor=4 if opts.num_workers else None, multiprocessing_context="spawn" if opts.num_workers else None,
+        PreparedRows(source, teacher),
+        batch_sampler=[idx for _, idx in plan[ready:]],
+        num_workers=opts.num_workers,
+        collate_fn=collate_rows,
+        prefetch_factor=4 if opts.num_workers else None,
+        multiprocessing_context="spawn" if opts.num_workers else None,
         worker_init_fn=WorkerInit() if opts.num_workers else None,  # workers die with the build, even by SIGKILL
     )
     total = sum(len(idx) for _, idx in plan)
@@ -288,22 +510,31 @@ def _run(writer: CacheWriter, source: Source, teacher: Teacher, shards: list[int
         writer.submit_shard(shard, {k: data[k] for k in teacher_names}, source_digest=src)
         parts.clear()
 
-    batches = iter(loader)
+    stream = iter(loader) if ready < len(plan) else None  # no workers for a build the sample covers
+    batches = itertools.chain(cut, stream or ())
     try:
         _feed(writer, plan, batches, teacher, parts, bar, flush)
     except DatasetError as e:
         raise DatasetError(f"{_one_line(e)} (the shards committed so far stay in {writer.location}: "
                            "rerun with --resume once the dataset is fixed)") from None
-    finally:  # stop the workers now, on errors too (torch's private API; absent without workers)
-        getattr(batches, "_shutdown_workers", lambda: None)()
+    finally:  # stop the workers now, on errors too
+        if stream is not None:
+            shutdown_workers(stream)
     bar.close()
     if opts.progress and rank == 0:
         dt = time.perf_counter() - t0
         tqdm.write(f"built {total} rows in {dt:.1f}s ({total / max(dt, 1e-9):.0f} rows/s)")
 
 
-def _feed(writer: CacheWriter, plan: list[tuple[int, list[int]]], batches: Any, teacher: Teacher,
-          parts: dict[str, list[np.ndarray]], bar: Any, flush: Callable[[int], None]) -> None:
+def _feed(
+    writer: CacheWriter,
+    plan: list[tuple[int, list[int]]],
+    batches: Any,
+    teacher: Teacher,
+    parts: dict[str, list[np.ndarray]],
+    bar: Any,
+    flush: Callable[[int], None],
+) -> None:
     current = None
     for (shard, idx), batch in zip(plan, batches, strict=True):
         if current is not None and shard != current:

@@ -60,6 +60,7 @@ import xxhash
 from torch.utils.data import Dataset, default_collate, get_worker_info
 
 from . import dtypes
+from .compat import new_shared_storage
 from .errors import ChecksumError, ConfigError, UnknownArrayError
 from .reader import CacheReader, row_indices
 from .sampler import TAG_SUBSET, PlannedBatch, SamplingLayout, permutation
@@ -152,8 +153,8 @@ def _select(reader: CacheReader, arrays: Iterable[str] | str | None) -> list[str
 def _shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     """An uninitialised tensor in shared memory (what default_collate does in workers, minus the copy)."""
     nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
-    storage = torch.UntypedStorage._new_shared(nbytes)
-    return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+    storage = new_shared_storage(nbytes)
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape)  # type: ignore[call-overload]  # stride: contiguous
 
 
 def _np_view(t: torch.Tensor) -> np.ndarray:
@@ -174,8 +175,13 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
     """
 
     def __init__(
-        self, location: str | os.PathLike[str], arrays: Iterable[str] | str | None = None, *,
-        rows: Sequence[int] | np.ndarray | None = None, verify: bool = True, storage_options: dict[str, Any] | None = None,
+        self,
+        location: str | os.PathLike[str],
+        arrays: Iterable[str] | str | None = None,
+        *,
+        rows: Sequence[int] | np.ndarray | None = None,
+        verify: bool = True,
+        storage_options: dict[str, Any] | None = None,
     ):
         reader = CacheReader(str(location), verify=verify, storage_options=storage_options)
         self.location = reader.location
@@ -188,8 +194,12 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         self.shard_rows = reader.manifest.shard_rows
         self.num_shards = reader.num_shards
         self.row_index = self._check_rows(rows)
-        self._row_nbytes = {n: math.prod(s.row_shape) * dtypes.numpy_dtype(s.dtype).itemsize for n, s in self.specs.items()}
-        self._torch_dtype = {n: dtypes.to_torch(np.empty(0, dtypes.numpy_dtype(s.dtype))).dtype for n, s in self.specs.items()}
+        self._row_nbytes = {
+            n: math.prod(s.row_shape) * dtypes.numpy_dtype(s.dtype).itemsize for n, s in self.specs.items()
+        }
+        self._torch_dtype = {
+            n: dtypes.to_torch(np.empty(0, dtypes.numpy_dtype(s.dtype))).dtype for n, s in self.specs.items()
+        }
         self._reader: CacheReader | None = None
         self._pid: int | None = None
         # stream -> shard -> (cache rows held, sorted; None: the whole shard), arrays of those rows,
@@ -222,8 +232,11 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         if self._reader is None or self._pid != os.getpid():
             r = CacheReader(self.location, verify=self.verify, storage_options=self.storage_options)
             if r.fingerprint != self.fingerprint:
-                raise ChecksumError(f"{self.location} changed since this dataset was created (another cache fingerprint)",
-                                    expected=self.fingerprint, actual=r.fingerprint)
+                raise ChecksumError(
+                    f"{self.location} changed since this dataset was created (another cache fingerprint)",
+                    expected=self.fingerprint,
+                    actual=r.fingerprint,
+                )
             self._reader, self._pid, self._windows, self._run, self.stats = r, os.getpid(), {}, None, ReadStats()
         return self._reader
 
@@ -251,7 +264,9 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         S, N = self.shard_rows, self.cache_rows
         rows = np.arange(N, dtype=np.int64) if self.row_index is None else self.row_index
         sizes = np.minimum(S, N - np.arange(self.num_shards, dtype=np.int64) * S)
-        selection = "all" if self.row_index is None else xxhash.xxh3_128_hexdigest(self.row_index.astype("<i8").tobytes())
+        selection = (
+            "all" if self.row_index is None else xxhash.xxh3_128_hexdigest(self.row_index.astype("<i8").tobytes())
+        )
         return SamplingLayout(shard_of=rows // S, shard_sizes=sizes, fingerprint=self.fingerprint, selection=selection)
 
     def subset(self, n: int, seed: int = 0) -> CacheDataset:
@@ -291,19 +306,22 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         if hint is not None and hint.run != self._run:  # another pass: what the streams held is not for it
             self._windows, self._run = {}, hint.run
         window = self._windows.setdefault(hint.stream, {}) if hint is not None else None
+        hold, need = (hint.hold, hint.need) if hint is not None else (frozenset(), {})
         S = self.shard_rows
         shard = rows // S
         direct: list[np.ndarray] = []
         if window is not None:  # remote stores start downloading the window's coming whole shards now
-            reader.prefetch([s for s in hint.hold if s not in window and self._window_rows(s, hint.need.get(s)) is None],
-                            self.arrays)
+            reader.prefetch(
+                [s for s in hold if s not in window and self._window_rows(s, need.get(s)) is None],
+                self.arrays,
+            )
         for s in np.unique(shard).tolist():
             sel = np.flatnonzero(shard == s)
-            if window is None or (s not in window and s not in hint.hold):
+            if window is None or (s not in window and s not in hold):
                 direct.append(sel)
                 continue
             if s not in window:
-                window[s] = self._read_for_window(s, hint.need.get(s))
+                window[s] = self._read_for_window(s, need.get(s))
             have, data = window[s]
             local = rows[sel] - s * S if have is None else np.searchsorted(have, rows[sel])
             for name in self.arrays:
@@ -311,7 +329,7 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         if window is not None:
             held = sum(self._window_nbytes(w) for w in self._windows.values())
             self.stats.peak_window_bytes = max(self.stats.peak_window_bytes, held)
-            for s in [s for s in window if s not in hint.hold]:
+            for s in [s for s in window if s not in hold]:
                 del window[s]
             self.stats.window_bytes = sum(self._window_nbytes(w) for w in self._windows.values())
         if direct:
@@ -325,7 +343,9 @@ class CacheDataset(Dataset[dict[str, torch.Tensor]]):
         self.stats.bytes_delivered += n * self.row_nbytes
         return out
 
-    def _read_for_window(self, shard: int, need: Sequence[int] | None) -> tuple[np.ndarray | None, dict[str, np.ndarray]]:
+    def _read_for_window(
+        self, shard: int, need: Sequence[int] | None
+    ) -> tuple[np.ndarray | None, dict[str, np.ndarray]]:
         """One read of what a stream takes from ``shard``: the whole shard (one object per array),
         or, when it takes only part of it, just those rows (each of their chunks decoded once)."""
         rows = self._window_rows(shard, need)

@@ -21,7 +21,7 @@ __all__ = ["run_demo"]
 def run_demo(out: str | Path, *, fresh: bool = False, **options: object) -> int:
     """Run the demo under ``out`` (``options``: :class:`~cachekit.paper.PaperOptions` fields); 0 when every
     cache check passed (verify and bitwise recompute of the teacher's cache)."""
-    results = run_paper(PaperOptions(out=str(out), fresh=fresh, **options))  # type: ignore[arg-type]
+    results = run_paper(PaperOptions(out=str(out), fresh=fresh, **options))
     ok = all(v for k, v in results["checks"].items() if k != "fingerprint")
     print(f"\ndemo {'OK' if ok else 'FAILED'}: everything under {out}")
     return 0 if ok else 1

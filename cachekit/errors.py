@@ -32,6 +32,7 @@ __all__ = [
     "CacheNotFoundError",
     "CachekitError",
     "ChecksumError",
+    "CompatibilityError",
     "ConfigError",
     "DatasetError",
     "ForwardCompatibilityError",
@@ -146,6 +147,15 @@ class ConfigError(CachekitError, ValueError):
     def __init__(self, problems: list[str] | str):
         self.problems = [problems] if isinstance(problems, str) else list(problems)
         super().__init__("; ".join(self.problems))
+
+
+class CompatibilityError(CachekitError, RuntimeError):
+    """An installed package no longer behaves as the private API cachekit relies on (see
+    :mod:`cachekit.compat`): the message names the package, its installed version, the version the
+    behaviour was verified against and what changed. Pin the verified version, or update
+    ``cachekit/compat.py`` and its guard tests (tests/test_compat.py). Exit 70: cachekit's to fix."""
+
+    exit_code = EXIT_INTERNAL
 
 
 class ChecksumError(CachekitError, OSError):

@@ -8,28 +8,30 @@ It builds the :class:`~cachekit.sampler.CacheSampler` (shuffle, ranks, workers, 
 moves batches from the workers to the trainer.
 
 Transport. A DataLoader worker normally returns each batch in freshly allocated shared memory, and
-first-touch page faults on it cost more than reading the rows (~0.9 GB/s on the benchmark machine);
-copying it once more in the main process would cost as much again. ``CacheLoader`` instead gives
+first-touch page faults on it cost more than reading the rows (docs/performance.md, "Shuffled
+epochs"); copying it once more in the main process would cost as much again. ``CacheLoader`` instead gives
 each worker a few shared-memory batch slots that it reuses. A worker fills a slot the main process
 has given back and returns a small ``_Delivery``; the main process lends the slot's tensors to the
 trainer as they are (no copy) and gives the slot back through the worker's pipe only once torch
 counts no tensor, view or numpy array referring to it any more. A slot is therefore never rewritten
 while anything can still read it. A trainer that keeps more than a couple of batches gets the
 further ones copied out (so workers never run out of slots), ``pin_memory=True`` copies into pinned
-memory, and a worker that finds no free slot returns ordinary shared-memory tensors.
+memory, and a worker that finds no free slot returns ordinary shared-memory tensors. The count of
+references comes from torch's private API, through :func:`cachekit.compat.storage_use_count`.
 
 Workers. ``CacheLoader`` keeps its workers from epoch to epoch (``persistent_workers``), with their
 readers, keep-alive connections, receive buffers and slots. New processes would get all of it anew
-each epoch, in memory the kernel must first zero: over HTTP that doubled the workers' CPU per byte
+each epoch, in memory the kernel must first zero, which over HTTP costs the workers CPU per byte
 (docs/performance.md, "Remote client").
 
 Errors. With cachekit's collate (the default, or :func:`~cachekit.dataset.collate`), a cachekit error in a
 worker (a damaged shard's :class:`~cachekit.errors.ChecksumError`, a server that went away) reaches
 the trainer as itself, with its attributes (``shard``, ``row``, ...) and its one-line message;
 torch would re-raise a new exception of the same type from the worker's traceback text (which is
-what a collate_fn of your own gets). Before raising, the loader shuts its workers down: left to torch's garbage
-collection, the teardown of the iterator took 5 s per worker (torch 2.11). A persistent loader
-starts new workers at its next iteration.
+what a collate_fn of your own gets). Before raising, the loader shuts its workers down
+(:func:`cachekit.compat.shutdown_workers`): left to torch's garbage collection, the teardown of the
+iterator takes seconds per worker (docs/performance.md, "Remote client", "Found while measuring").
+A persistent loader starts new workers at its next iteration.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
+from .compat import drop_persistent_iterator, new_shared_storage, shutdown_workers, storage_use_count
 from .dataset import CacheDataset, ReadStats
 from .dataset import collate as dataset_collate
 from .errors import CachekitError
@@ -52,12 +55,6 @@ from .sampler import CacheSampler
 from .workers import WorkerInit
 
 __all__ = ["CacheLoader"]
-
-
-# torch's count of references to a storage (tensors and views of it): how the main process knows
-# that the trainer has dropped every tensor of a lent slot. Private in torch; without it slots are
-# copied out instead of lent.
-_storage_refs = getattr(torch._C, "_storage_Use_Count", None)
 
 
 @dataclass
@@ -100,7 +97,7 @@ class _Slots:
 
         self.buffers = [[_carve(dataset, batch_size) for _ in range(slots)] for _ in range(workers)]
         self.storages = [[next(iter(b.values())).untyped_storage() for b in w] for w in self.buffers]
-        self.idle_refs = _storage_refs(self.storages[0][0]._cdata) if _storage_refs else None
+        self.idle_refs = storage_use_count(self.storages[0][0])  # torch's count: tensors and views of it
         pipes = [mp.Pipe(duplex=False) for _ in range(workers)]
         self.freed = [r for r, _ in pipes]      # read by worker w
         self.give_back = [w for _, w in pipes]  # written by the main process
@@ -143,7 +140,7 @@ class _Slots:
         """Give back every lent slot that no tensor refers to any more."""
         keep = []
         for w, s in self.lent:
-            if _storage_refs(self.storages[w][s]._cdata) <= self.idle_refs:
+            if storage_use_count(self.storages[w][s]) <= self.idle_refs:
                 self.lent_mask[w, s] = False  # (before the slot is sent: a worker reading the mask may take it)
                 self.give_back[w].send(s)
             else:
@@ -166,12 +163,13 @@ def _carve(dataset: CacheDataset, batch_size: int) -> dict[str, torch.Tensor]:
     for name in dataset.arrays:
         offsets[name] = total
         total += -(-batch_size * dataset._row_nbytes[name] // 64) * 64  # 64-byte aligned
-    storage = torch.UntypedStorage._new_shared(max(total, 1))
+    storage = new_shared_storage(max(total, 1))
     out = {}
     for name, off in offsets.items():
         dt = dataset._torch_dtype[name]
-        out[name] = torch.empty(0, dtype=dt).set_(storage, off // torch.empty(0, dtype=dt).element_size(),
-                                                  (batch_size, *dataset.specs[name].row_shape))
+        out[name] = torch.empty(0, dtype=dt).set_(  # type: ignore[call-overload]  # stride: contiguous
+            storage, off // torch.empty(0, dtype=dt).element_size(), (batch_size, *dataset.specs[name].row_shape)
+        )
     return out
 
 
@@ -282,7 +280,7 @@ class CacheLoader(DataLoader):
         if slots is not None and self.persistent_workers:
             self._slots = slots
         view.slots = slots
-        lend = slots is not None and _storage_refs is not None and not self._pin
+        lend = slots is not None and not self._pin
         it = super().__iter__()
         try:
             while True:
@@ -300,15 +298,16 @@ class CacheLoader(DataLoader):
                         self._shut_down(it)
                         raise got.error
                     self._worker_stats[got.worker] = got.stats
-                    if got.slot is None:
+                    slot = got.slot
+                    if slot is None:
                         got = {k: v.pin_memory() if self._pin else v for k, v in (got.tensors or {}).items()}
                     elif lend and slots.held(got.worker) < 2:  # type: ignore[union-attr]
                         # A trainer holds the batch it works on (and the one before, until its loop
                         # variable moves on); holding more, it keeps batches: copy those out, so
                         # the worker never waits for a slot.
-                        got = slots.lend(got.worker, got.slot, got.n)  # type: ignore[union-attr]
+                        got = slots.lend(got.worker, slot, got.n)  # type: ignore[union-attr]
                     else:
-                        got = slots.copy_out(got.worker, got.slot, got.n, self._pin)  # type: ignore[union-attr]
+                        got = slots.copy_out(got.worker, slot, got.n, self._pin)  # type: ignore[union-attr]
                 self._delivered += 1
                 yield got
                 del got  # the trainer's reference is the only one left, so reclaim() can see it go
@@ -318,11 +317,9 @@ class CacheLoader(DataLoader):
     def _shut_down(self, it: Any) -> None:
         """Stop the workers of iterator ``it`` now, after one of them raised (see the module docstring);
         a persistent loader starts new ones at its next iteration."""
-        shutdown = getattr(it, "_shutdown_workers", None)
-        if shutdown is not None:  # torch's multi-process iterator (private API: absent in-process)
-            shutdown()
+        shutdown_workers(it)
         if self.persistent_workers:
-            self._iterator = None
+            drop_persistent_iterator(self)
 
     def read_stats(self) -> ReadStats:
         """What the current (or last) iteration's workers decoded and delivered, summed (in-process

@@ -33,16 +33,23 @@ __all__ = ["MANIFEST_KEY", "manifest_digest", "parse_manifest", "read_manifest",
 MANIFEST_KEY = "cachekit"
 
 
+def _document(manifest: Manifest, *, exclude: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """The manifest as stored: fields a later format version added are left out while they hold
+    nothing (``codec_choices``), so a v1 manifest reads back, and digests, exactly as written."""
+    drop = set(exclude) | ({"codec_choices"} if not manifest.codec_choices else set())
+    return manifest.model_dump(mode="json", exclude=drop)
+
+
 def manifest_digest(manifest: Manifest) -> str:
     """xxh3-128 of the manifest's canonical JSON, ``manifest_digest`` itself left out."""
-    return digest_json(manifest.model_dump(mode="json", exclude={"manifest_digest"}))
+    return digest_json(_document(manifest, exclude=frozenset({"manifest_digest"})))
 
 
 def write_manifest(objects: ObjectStore, manifest: Manifest) -> Manifest:
     """Seal ``manifest`` with its digest and write it as the root group's zarr.json (atomic).
     Returns the sealed manifest."""
     sealed = manifest.model_copy(update={"manifest_digest": manifest_digest(manifest)})
-    doc = {"zarr_format": 3, "node_type": "group", "attributes": {MANIFEST_KEY: sealed.model_dump(mode="json")}}
+    doc = {"zarr_format": 3, "node_type": "group", "attributes": {MANIFEST_KEY: _document(sealed)}}
     objects.set("zarr.json", json.dumps(doc, indent=1).encode())
     return sealed
 
@@ -76,21 +83,27 @@ def parse_manifest(attrs: dict[str, Any], location: str) -> Manifest:
         raise ManifestError(f"{location}: manifest has no integer format_version")
     if version > FORMAT_VERSION:
         raise ForwardCompatibilityError(
-            f"{location} is cache format v{version}, newer than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): upgrade cachekit"
+            f"{location} is cache format v{version}, newer than this cachekit reads "
+            f"(v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): upgrade cachekit"
         )
     if version < MIN_FORMAT_VERSION:
         raise BackwardCompatibilityError(
-            f"{location} is cache format v{version}, older than this cachekit reads (v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): rebuild the cache"
+            f"{location} is cache format v{version}, older than this cachekit reads "
+            f"(v{MIN_FORMAT_VERSION}..v{FORMAT_VERSION}): rebuild the cache"
         )
     try:
         manifest = Manifest.model_validate(raw)
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "manifest"
-        raise ManifestError(f"{location}: invalid manifest at {where}: {first['msg']} ({e.error_count()} problem(s))") from None
+        raise ManifestError(
+            f"{location}: invalid manifest at {where}: {first['msg']} ({e.error_count()} problem(s))"
+        ) from None
     actual = manifest_digest(manifest)
     if manifest.manifest_digest != actual:
-        raise ChecksumError(f"{location}: manifest does not match its digest", expected=manifest.manifest_digest, actual=actual)
+        raise ChecksumError(
+            f"{location}: manifest does not match its digest", expected=manifest.manifest_digest, actual=actual
+        )
     return manifest
 
 

@@ -38,58 +38,60 @@ import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
+from pydantic import Field, field_validator
+
+from .options import Options
+
+if TYPE_CHECKING:
+    from .teachers.prismatic import PrismaticTeacher
 
 __all__ = ["PaperOptions", "pool_quantiles", "run_paper"]
 
 
-@dataclass
-class PaperOptions:
-    """The size of the miniature paper (defaults: the ``./dev demo`` run, see docs/performance.md for its time)."""
+class PaperOptions(Options):
+    """The size of the miniature paper (defaults: the ``./dev demo`` run, see docs/performance.md for
+    its time). Construction checks every field at once (ConfigError naming each ``--flag``)."""
+
+    _flag_names = True
 
     out: str = "demo-out"
-    family: str = "oft"
+    family: Literal["oft", "cogact"] = "oft"
     seed: int = 0
-    episodes: int = 48  #: training episodes of the toy dataset
-    heldout_episodes: int = 8  #: held-out episodes (offline evaluation)
-    teacher_steps: int = 2000  #: SFT steps that train the toy teacher from its random init
+    episodes: int = Field(48, ge=1)  #: training episodes of the toy dataset
+    heldout_episodes: int = Field(8, ge=1)  #: held-out episodes (offline evaluation)
+    teacher_steps: int = Field(2000, ge=1)  #: SFT steps that train the toy teacher from its random init
     teacher_lr: float = 1e-3
-    batch_size: int = 8
-    ratios: tuple[float, ...] = (0.3, 0.6, 0.9)
-    criteria: tuple[str, ...] = ("action-taylor", "magnitude")
-    recovery_seeds: tuple[int, ...] = (0,)
-    recovery_steps: int = 150
+    batch_size: int = Field(8, ge=1)
+    ratios: tuple[float, ...] = Field((0.3, 0.6, 0.9), min_length=1)
+    criteria: tuple[str, ...] = Field(("action-taylor", "magnitude"), min_length=1)
+    recovery_seeds: tuple[int, ...] = Field((0,), min_length=1)
+    recovery_steps: int = Field(150, ge=1)
     recovery_lr: float = 5e-4
-    calib: int = 128  #: calibration rows for the Taylor criterion
-    rollout_episodes: int = 12  #: initial states of the closed-loop evaluation
-    variants: int = 2  #: target colours per initial state (clusters)
+    calib: int = Field(128, ge=1)  #: calibration rows for the Taylor criterion
+    rollout_episodes: int = Field(12, ge=1)  #: initial states of the closed-loop evaluation
+    variants: int = Field(2, ge=1)  #: target colours per initial state (clusters)
     max_steps: int | None = None  #: episode cap (None: the toy world's 60)
     fresh: bool = False
     progress: bool = True
     verify: bool = True  #: verify + recompute the teacher cache bitwise (the original demo's check)
-    workers: int = 2  #: processes for the independent recovery runs (2: this machine's cores; 1: in this process)
+    #: processes for the independent recovery runs (2: this machine's cores; 1: in this process)
+    workers: int = Field(2, ge=1)
 
-    def problems(self) -> list[str]:
-        """Every invalid value."""
-        out = []
-        if self.family not in ("oft", "cogact"):
-            out.append(f"--family must be oft or cogact, got {self.family!r}")
-        for name in ("episodes", "heldout_episodes", "teacher_steps", "batch_size", "recovery_steps", "calib", "rollout_episodes",
-                     "variants", "workers"):
-            if int(getattr(self, name)) < 1:
-                out.append(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.ratios or any(not 0 < r < 1 for r in self.ratios):
-            out.append(f"--ratios must lie in (0, 1), got {self.ratios}")
-        if not self.criteria or not self.recovery_seeds:
-            out.append("--criteria and --recovery-seeds must not be empty")
-        return out
+    @field_validator("ratios")
+    @classmethod
+    def _fractions(cls, ratios: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not 0 < r < 1 for r in ratios):
+            raise ValueError(f"--ratios must lie in (0, 1), got {ratios}")
+        return ratios
 
 
-def pool_quantiles(root: Path, keys: tuple[str, ...] = ("action", "observation.state")) -> dict[str, dict[str, list[float]]]:
+def pool_quantiles(
+    root: Path, keys: tuple[str, ...] = ("action", "observation.state")
+) -> dict[str, dict[str, list[float]]]:
     """Rewrite ``meta/stats.json``'s q01/q99 of ``keys`` as quantiles over all frames; returns the new values."""
     from .toy import load_toy_dataset
 
@@ -112,7 +114,8 @@ class _Stages:
     """Wall time per stage (``timings.json``) and the stage headers printed as the pipeline goes."""
 
     def __init__(self, log: Callable[[str], None]):
-        self.log, self.seconds = log, {}
+        self.log = log
+        self.seconds: dict[str, float] = {}
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -135,27 +138,65 @@ def _dataset(root: Path, episodes: int, seed: int) -> Path:
 def _build(dataset: Path, teacher: Path, out: Path, batch_size: int) -> Path:
     from .build import BuildOptions, build
 
-    build(BuildOptions(dataset=str(dataset), teacher=str(teacher), out=str(out), resume=True, shard_rows=64, num_workers=0,
-                       batch_size=batch_size, progress=False))
+    build(
+        BuildOptions(
+            dataset=str(dataset),
+            teacher=str(teacher),
+            out=str(out),
+            resume=True,
+            shard_rows=64,
+            num_workers=0,
+            batch_size=batch_size,
+            progress=False,
+        )
+    )
     return out
 
 
-def _recover(cache: Path, student: Path, objective: str, out: Path, *, steps: int, lr: float, batch_size: int, seed: int,
-             full: bool, progress: bool) -> Path:
+def _recover(
+    cache: Path,
+    student: Path,
+    objective: str,
+    out: Path,
+    *,
+    steps: int,
+    lr: float,
+    batch_size: int,
+    seed: int,
+    full: bool,
+    progress: bool,
+    head: Literal["train", "freeze"] | None = None,
+) -> Path:
+    """One recovery run into ``out`` (reused when its final student exists); ``head`` None: the family's default."""
     from .recover import RecoverConfig, recover
 
     final = out / "final"
     if not (final / "config.json").exists():
         shutil.rmtree(out, ignore_errors=True)
-        recover(RecoverConfig(cache=str(cache), student=str(student), objective=objective, out=str(out), steps=steps, lr=lr,
-                              batch_size=batch_size, seed=seed, full_finetune=full, merge=True, progress=progress), log=lambda s: None)
+        recover(
+            RecoverConfig(
+                cache=str(cache),
+                student=str(student),
+                objective=objective,
+                out=str(out),
+                steps=steps,
+                lr=lr,
+                batch_size=batch_size,
+                seed=seed,
+                full_finetune=full,
+                head=head,
+                merge=True,
+                progress=progress,
+            ),
+            log=lambda s: None,
+        )
     return final
 
 
 def _recover_all(jobs: dict[Any, tuple[Path, Path, str, Path]], o: PaperOptions) -> dict[Any, Path]:
     """Every recovery run of the grid; independent runs (each seeded, one CPU thread) go to ``o.workers``
     spawned processes, so the result does not depend on how many there are."""
-    kw = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False)
+    kw: dict[str, Any] = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False)
     if o.workers <= 1 or len(jobs) <= 1:
         return {key: _recover(*job, seed=key[2], progress=o.progress, **kw) for key, job in jobs.items()}
     import multiprocessing
@@ -186,7 +227,6 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     """Run the whole pipeline (see the module docstring); returns ``results.json``'s content."""
     import torch
 
-    from .errors import ConfigError
     from .info import cache_info, format_info
     from .loop.stats import compare
     from .prune.run import PruneOptions, prune
@@ -195,8 +235,6 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     from .teachers import load_teacher, save_teacher
     from .verify import verify
 
-    if p := o.problems():
-        raise ConfigError("; ".join(p))
     torch.set_num_threads(1)
     out = Path(o.out)
     if o.fresh and out.exists():
@@ -211,19 +249,23 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     with stage(f"teacher: {preset} preset -> cache of inputs and targets -> SFT, full fine-tuning"):
         init = out / "teachers" / "init"
         if not (init / "config.json").exists():
-            save_teacher(load_teacher(preset), init, overwrite=True)
+            save_teacher(cast("PrismaticTeacher", load_teacher(preset)), init, overwrite=True)  # a transformer preset
         init_cache = _build(data, init, out / "caches" / "init.zarr", o.batch_size)
+        # the head trains too: a teacher learns from its random init (recovery's CogACT default freezes the DiT)
         trained = _recover(init_cache, init, "sft", out / "runs" / "teacher", steps=o.teacher_steps, lr=o.teacher_lr,
-                           batch_size=o.batch_size, seed=o.seed, full=True, progress=o.progress)
+                           batch_size=o.batch_size, seed=o.seed, full=True, progress=o.progress, head="train")
     with stage("teacher cache: build, verify, recompute bitwise"):
         cache = _build(data, trained, out / "caches" / "teacher.zarr", o.batch_size)
         heldout = _build(held, trained, out / "caches" / "heldout.zarr", o.batch_size)
-        checks = {"verify": True, "recompute": True}
+        checks: dict[str, bool | str | None] = {"verify": True, "recompute": True}
         if o.verify:
             rep = verify(str(cache))
             again = recompute(str(cache), str(trained))
             checks = {"verify": rep.ok, "recompute": again.ok, "fingerprint": rep.recomputed_fingerprint}
-            log(f"verify {'OK' if rep.ok else 'FAILED'}; recompute " + ", ".join(f"{r.array}: {r.differing} of {r.elements} differ" for r in again.arrays))
+            log(
+                f"verify {'OK' if rep.ok else 'FAILED'}; recompute "
+                + ", ".join(f"{r.array}: {r.differing} of {r.elements} differ" for r in again.arrays)
+            )
         log(format_info(cache_info(str(cache))))
     from .reader import CacheReader
 
@@ -235,12 +277,24 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
                 d = out / "students" / f"{c}-{round(100 * r)}"
                 if not (d / "config.json").exists():
                     shutil.rmtree(d, ignore_errors=True)
-                    prune(PruneOptions(teacher=str(trained), cache=str(cache), ratios=[r], criterion=c, calib=calib, seed=o.seed,
-                                       out=str(d), progress=False))
+                    prune(
+                        PruneOptions(
+                            teacher=str(trained),
+                            cache=str(cache),
+                            ratios=[r],
+                            criterion=c,
+                            calib=calib,
+                            seed=o.seed,
+                            out=str(d),
+                            progress=False,
+                        )
+                    )
                 rec = json.loads((d / "pruning.json").read_text())
                 students[(c, r)] = {"dir": d, "effective": rec["effective_reduction"]}
                 log(f"{c} {r:.0%}: effective reduction {rec['effective_reduction']:.1%}")
-    with stage(f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {list(o.recovery_seeds)}, {o.workers} process(es)"):
+    with stage(
+        f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {list(o.recovery_seeds)}, {o.workers} process(es)"
+    ):
         jobs = {((c, r), obj, k): (cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}")
                 for (c, r), s in students.items() for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
         finals = _recover_all(jobs, o)
@@ -270,22 +324,46 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
             row = {"criterion": c, "nominal": r, "effective": s["effective"], "none": _rate(outcomes[key])}
             for obj in ("sft", "sft+kd"):
                 row[obj] = float(np.mean([_rate(outcomes[f"{key}-{obj}-s{k}"]) for k in o.recovery_seeds]))
-            tests = [compare(outcomes[f"{key}-sft-s{k}"], outcomes[f"{key}-sft+kd-s{k}"], clustered=o.variants > 1 and o.rollout_episodes > 1)
-                     for k in o.recovery_seeds]
+            tests = [
+                compare(
+                    outcomes[f"{key}-sft-s{k}"],
+                    outcomes[f"{key}-sft+kd-s{k}"],
+                    clustered=o.variants > 1 and o.rollout_episodes > 1,
+                )
+                for k in o.recovery_seeds
+            ]
             row["delta"] = row["sft+kd"] - row["sft"]
             row["p_per_seed"] = [t.p for t in tests]
             row["significant"] = all(t.p < 0.05 for t in tests)
-            row["vs_teacher_p"] = {obj: [compare(teacher, outcomes[f"{key}-{obj}-s{k}"]).p_mcnemar for k in o.recovery_seeds]
-                                   for obj in ("sft", "sft+kd")}
-            row["hidden_mse"] = {obj: float(np.mean([offline[f"{key}-{obj}-s{k}"]["hidden_mse"] for k in o.recovery_seeds]))
-                                 for obj in ("sft", "sft+kd")} | {"none": offline[key]["hidden_mse"]}
-            row["action_l1"] = {obj: float(np.mean([offline[f"{key}-{obj}-s{k}"]["model_vs_targets"]["action_l1_normalized"] for k in o.recovery_seeds]))
-                                for obj in ("sft", "sft+kd")} | {"none": offline[key]["model_vs_targets"]["action_l1_normalized"]}
+            row["vs_teacher_p"] = {
+                obj: [compare(teacher, outcomes[f"{key}-{obj}-s{k}"]).p_mcnemar for k in o.recovery_seeds]
+                for obj in ("sft", "sft+kd")
+            }
+            row["hidden_mse"] = {
+                obj: float(np.mean([offline[f"{key}-{obj}-s{k}"]["hidden_mse"] for k in o.recovery_seeds]))
+                for obj in ("sft", "sft+kd")
+            } | {"none": offline[key]["hidden_mse"]}
+            row["action_l1"] = {
+                obj: float(
+                    np.mean(
+                        [
+                            offline[f"{key}-{obj}-s{k}"]["model_vs_targets"]["action_l1_normalized"]
+                            for k in o.recovery_seeds
+                        ]
+                    )
+                )
+                for obj in ("sft", "sft+kd")
+            } | {"none": offline[key]["model_vs_targets"]["action_l1_normalized"]}
             rows.append(row)
-        results = {"options": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(o).items()}, "checks": checks,
-                   "expert_success": _rate(expert), "teacher_success": _rate(teacher),
-                   "teacher_offline": {"action_l1": offline["teacher"]["model_vs_targets"]["action_l1_normalized"]}, "rows": rows,
-                   "timings_s": stage.seconds}
+        results = {
+            "options": {k: list(v) if isinstance(v, tuple) else v for k, v in o.model_dump().items()},
+            "checks": checks,
+            "expert_success": _rate(expert),
+            "teacher_success": _rate(teacher),
+            "teacher_offline": {"action_l1": offline["teacher"]["model_vs_targets"]["action_l1_normalized"]},
+            "rows": rows,
+            "timings_s": stage.seconds,
+        }
         (out / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
         (out / "results.md").write_text(format_table(results) + "\n")
         plot(results, out / "success.png")
@@ -306,18 +384,23 @@ def _stars(p: float) -> str:
 def format_table(results: dict[str, Any]) -> str:
     """The paper's grid as Markdown (closed-loop success, %; held-out hidden-state MSE to the teacher)."""
     o = results["options"]
-    lines = [f"Closed-loop success on {o['rollout_episodes']} x {o['variants']} paired toy episodes: scripted expert "
-             f"{100 * results['expert_success']:.0f}%, teacher {100 * results['teacher_success']:.0f}% "
-             f"(toy-{o['family']}, {o['teacher_steps']} SFT steps). Recovery: {o['recovery_steps']} steps, "
-             f"seeds {o['recovery_seeds']}; Δ = SFT+KD − SFT, stars when McNemar's exact test agrees in every seed.", "",
-             "| criterion | nominal | effective | none | SFT | SFT+KD | Δ | hidden MSE none / SFT / SFT+KD |",
-             "|---|---:|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        f"Closed-loop success on {o['rollout_episodes']} x {o['variants']} paired toy episodes: scripted expert "
+        f"{100 * results['expert_success']:.0f}%, teacher {100 * results['teacher_success']:.0f}% "
+        f"(toy-{o['family']}, {o['teacher_steps']} SFT steps). Recovery: {o['recovery_steps']} steps, "
+        f"seeds {o['recovery_seeds']}; Δ = SFT+KD − SFT, stars when McNemar's exact test agrees in every seed.",
+        "",
+        "| criterion | nominal | effective | none | SFT | SFT+KD | Δ | hidden MSE none / SFT / SFT+KD |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
     for r in results["rows"]:
         star = _stars(max(r["p_per_seed"])) if r["significant"] else ""
         h = r["hidden_mse"]
-        lines.append(f"| {r['criterion']} | {100 * r['nominal']:.0f}% | {100 * r['effective']:.1f}% | {100 * r['none']:.0f} | "
-                     f"{100 * r['sft']:.0f} | {100 * r['sft+kd']:.0f} | {100 * r['delta']:+.0f}{star} | "
-                     f"{h['none']:.3g} / {h['sft']:.3g} / {h['sft+kd']:.3g} |")
+        lines.append(
+            f"| {r['criterion']} | {100 * r['nominal']:.0f}% | {100 * r['effective']:.1f}% | {100 * r['none']:.0f} | "
+            f"{100 * r['sft']:.0f} | {100 * r['sft+kd']:.0f} | {100 * r['delta']:+.0f}{star} | "
+            f"{h['none']:.3g} / {h['sft']:.3g} / {h['sft+kd']:.3g} |"
+        )
     return "\n".join(lines)
 
 
@@ -339,7 +422,9 @@ def plot(results: dict[str, Any], path: Path) -> Path:
             ax.plot(x, [100 * r[obj] for r in rows], color=colour, linestyle=ls, marker=markers[ci % 4],
                     label=f"{c}, {'no recovery' if obj == 'none' else obj.upper()}")
     ax.axhline(100 * results["teacher_success"], color="black", linewidth=1.2, label="teacher")
-    ax.axhline(100 * results["expert_success"], color="tab:green", linewidth=0.8, linestyle="-.", label="scripted expert")
+    ax.axhline(
+        100 * results["expert_success"], color="tab:green", linewidth=0.8, linestyle="-.", label="scripted expert"
+    )
     ax.set_xlabel("effective backbone reduction (%)")
     ax.set_ylabel("closed-loop success (%)")
     ax.set_ylim(-3, 103)

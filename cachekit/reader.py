@@ -17,7 +17,9 @@ cheap to pickle before first use).
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,7 @@ import zarr
 from zarr.storage import LocalStore
 
 from . import dtypes
+from .compat import zarr_sync
 from .errors import ChecksumError, IncompleteCacheError, UnknownArrayError
 from .fingerprint import row_digests, shard_fingerprint
 from .manifest import parse_manifest, read_manifest
@@ -35,8 +38,24 @@ from .store import CHECKSUM_ARRAY, JOURNAL_PREFIX, ObjectStore, Prefetching, ope
 
 __all__ = ["CacheReader", "parse_manifest", "row_indices"]  # parse_manifest: cachekit.manifest's, kept here too
 
+#: Threads that verify a shard's rows (xxh3 releases the GIL): one per core, at most 4.
+VERIFY_THREADS = min(4, os.cpu_count() or 1)
+#: A shard read of fewer bytes is verified in the calling thread (threads cost more than they save).
+_PARALLEL_VERIFY_BYTES = 8 << 20
+_verify_pool: tuple[int, ThreadPoolExecutor] | None = None
 
-def row_indices(indices: Sequence[int] | np.ndarray, n: int, what: str = "row", *, negative: bool = False) -> np.ndarray:
+
+def _pool() -> ThreadPoolExecutor:
+    """The process's verification threads (made again in a forked child, whose parent's threads are gone)."""
+    global _verify_pool
+    if _verify_pool is None or _verify_pool[0] != os.getpid():
+        _verify_pool = (os.getpid(), ThreadPoolExecutor(VERIFY_THREADS, thread_name_prefix="cachekit-verify"))
+    return _verify_pool[1]
+
+
+def row_indices(
+    indices: Sequence[int] | np.ndarray, n: int, what: str = "row", *, negative: bool = False
+) -> np.ndarray:
     """``indices`` as int64 positions in ``0..n-1``. TypeError for anything but integers (floats,
     bools, None: a ``1.7`` must not silently read row 1); IndexError, naming the index, for one
     outside the range (however large: no OverflowError). ``negative=True``: negative indices count
@@ -155,7 +174,9 @@ class CacheReader:
             want = self.manifest.metadata_digests.get(key)
             got = xxhash.xxh3_128_hexdigest(raw)
             if self.verify and want is not None and want != got:
-                raise ChecksumError(f"metadata {key} does not match the manifest", array=name, expected=want, actual=got)
+                raise ChecksumError(
+                    f"metadata {key} does not match the manifest", array=name, expected=want, actual=got
+                )
             docs[name] = raw
         for name in arrays:
             dtype = dtypes.numpy_dtype(self.specs[name].dtype) if name in self.specs else np.dtype("uint64")
@@ -178,7 +199,13 @@ class CacheReader:
             for name, j in self._column.items():
                 got = shard_fingerprint(digests[:, j])
                 if got != rec.fingerprints[name]:
-                    raise ChecksumError("row digests do not match the manifest", array=name, shard=shard, expected=rec.fingerprints[name], actual=got)
+                    raise ChecksumError(
+                        "row digests do not match the manifest",
+                        array=name,
+                        shard=shard,
+                        expected=rec.fingerprints[name],
+                        actual=got,
+                    )
         self._digests[shard] = digests
         return digests
 
@@ -193,7 +220,11 @@ class CacheReader:
         key = (name, shard)
         if key not in self._indices:
             okey = shard_key(name, len(layout.row_shape), shard)
-            tail = whole[-layout.index_nbytes:] if whole is not None else self.objects.get_suffix(okey, layout.index_nbytes)
+            tail = (
+                whole[-layout.index_nbytes :]
+                if whole is not None
+                else self.objects.get_suffix(okey, layout.index_nbytes)
+            )
             if tail is None or (whole is not None and whole.size == 0):
                 # Zarr omits a shard that is all fill value: every chunk slot absent (zeros). Row
                 # digests still guard against a deleted shard that held anything else.
@@ -210,7 +241,9 @@ class CacheReader:
         start, stop = self.shard_range(shard)
         return self._read_array_chunks(self._names([name])[0], shard, None)[: stop - start]
 
-    def _read_array_chunks(self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True) -> np.ndarray:
+    def _read_array_chunks(
+        self, name: str, shard: int, chunks: Sequence[int] | None, *, check: bool = True
+    ) -> np.ndarray:
         """Rows of ``shard`` for the given chunk slots (None: all), decoded, as one array.
 
         The result holds ``len(chunks) * chunk_rows`` rows (or the whole shard's slots), in the order
@@ -241,18 +274,28 @@ class CacheReader:
             offs = index[wanted, 0].astype(np.int64)
             lens = index[wanted, 1].astype(np.int64)
             first = int(offs[0])
-            if (np.all(lens == layout.chunk_nbytes) and np.all(offs == first + np.arange(len(wanted)) * layout.chunk_nbytes)
-                    and first + len(wanted) * layout.chunk_nbytes <= whole.size - layout.index_nbytes):
-                return whole[first:first + len(wanted) * layout.chunk_nbytes].view(layout.dtype).reshape(len(wanted) * C, *layout.row_shape)
+            if (
+                np.all(lens == layout.chunk_nbytes)
+                and np.all(offs == first + np.arange(len(wanted)) * layout.chunk_nbytes)
+                and first + len(wanted) * layout.chunk_nbytes <= whole.size - layout.index_nbytes
+            ):
+                return (
+                    whole[first : first + len(wanted) * layout.chunk_nbytes]
+                    .view(layout.dtype)
+                    .reshape(len(wanted) * C, *layout.row_shape)
+                )
         out = np.empty((len(wanted) * C, *layout.row_shape), dtype=layout.dtype)
         for pos, k in enumerate(wanted):
             if not chunk_present(index, k):  # never written: the fill value (0), as Zarr reads it
                 out[pos * layout.chunk_rows:(pos + 1) * layout.chunk_rows] = 0
                 continue
             off, nbytes = int(index[k, 0]), int(index[k, 1])
+            raw: np.ndarray | bytes | None
             if whole is not None:
                 if off + nbytes > whole.size - layout.index_nbytes:
-                    raise ChecksumError(f"chunk {k} lies outside the shard object (truncated?)", array=name, shard=shard)
+                    raise ChecksumError(
+                        f"chunk {k} lies outside the shard object (truncated?)", array=name, shard=shard
+                    )
                 raw = whole[off:off + nbytes]
             else:
                 raw = self.objects.get_range(okey, off, off + nbytes)
@@ -280,7 +323,10 @@ class CacheReader:
 
     def _object_keys(self, shard: int, names: Iterable[str]) -> list[str]:
         """Store keys of ``shard``'s objects: its row digests first, then the named arrays."""
-        return [shard_key(CHECKSUM_ARRAY, 1, shard), *(shard_key(n, len(self.specs[n].row_shape), shard) for n in names)]
+        return [
+            shard_key(CHECKSUM_ARRAY, 1, shard),
+            *(shard_key(n, len(self.specs[n].row_shape), shard) for n in names),
+        ]
 
     def prefetch(self, shards: Iterable[int], names: Iterable[str] | None = None) -> None:
         """Hint that these shards of the named arrays (default all) will be read whole soon.
@@ -316,7 +362,13 @@ class CacheReader:
                     if attempts == 1:
                         raise
                     err = ChecksumError(f"{e} (the same in all {attempts} downloads from {self.location})")
-                    err.array, err.shard, err.row, err.expected, err.actual = e.array, e.shard, e.row, e.expected, e.actual
+                    err.array, err.shard, err.row, err.expected, err.actual = (
+                        e.array,
+                        e.shard,
+                        e.row,
+                        e.expected,
+                        e.actual,
+                    )
                     raise err from e
                 for name in [*self.specs, CHECKSUM_ARRAY]:
                     self._indices.pop((name, e.shard), None)
@@ -334,30 +386,77 @@ class CacheReader:
         start, stop = self.shard_range(shard)
         names = self._names(names)
         self.prefetch([shard], names)  # remote: every array of the shard at once
-        out: dict[str, Any] = {}
         local = np.arange(stop - start)
-        for name in names:
-            data = self._read_array_chunks(name, shard, None)[: stop - start]
-            self._verify_rows(name, shard, local, data)
-            out[name] = data
+        out: dict[str, Any] = {name: self._read_array_chunks(name, shard, None)[: stop - start] for name in names}
+        self._verify_shard(shard, local, out)
         return _maybe_torch(out, torch)
 
-    def read_rows(self, start: int, stop: int, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
-        """Rows ``[start, stop)``."""
+    def _verify_shard(self, shard: int, local: np.ndarray, arrays: dict[str, np.ndarray]) -> None:
+        """:meth:`_verify_rows` for every array of a shard read, on :data:`VERIFY_THREADS` threads
+        (large arrays split in row blocks) when it is large; the error raised is the first in array
+        order, then row order, as a one-thread check would raise it."""
+        if not self.verify:
+            return
+        total = sum(a.nbytes for a in arrays.values())
+        if VERIFY_THREADS < 2 or total < _PARALLEL_VERIFY_BYTES:
+            for name, data in arrays.items():
+                self._verify_rows(name, shard, local, data)
+            return
+        self.row_digests(shard)  # read and checked once, before the threads use it
+        block = max(1, -(-total // (2 * VERIFY_THREADS)))  # bytes per task: two tasks per thread
+        futures: list[Future[None]] = []
+        for name, data in arrays.items():
+            row_bytes = max(1, data.nbytes // max(1, len(data)))
+            step = max(1, block // row_bytes)
+            for a in range(0, len(data), step):
+                part = (local[a:a + step], data[a:a + step])
+                futures.append(_pool().submit(self._verify_rows, name, shard, *part))
+        for f in futures:
+            f.result()
+
+    def read_rows(
+        self, start: int, stop: int, names: Iterable[str] | None = None, *, torch: bool = False, views: bool = False
+    ) -> dict[str, Any]:
+        """Rows ``[start, stop)``, each array a fresh array the caller owns.
+
+        ``views=True``: when the range lies in one shard, its arrays are views of the decoded shard,
+        as :meth:`read_shard` returns them (uncompressed arrays: copy-on-write views of the mapped
+        file, so writes never reach the cache), verified, without the copy (read_shard's speed); a
+        range across shards is copied as without it."""
         if not 0 <= start <= stop <= self.rows:
             raise IndexError(f"row range [{start}, {stop}) outside 0..{self.rows}")
+        S = self.manifest.shard_rows
+        if views and stop > start and start // S == (stop - 1) // S:
+            return self._refetching(lambda: self._read_view(start, stop, names, torch))
         return self.read_indices(np.arange(start, stop), names, torch=torch)
 
-    def read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False) -> dict[str, Any]:
+    def _read_view(self, start: int, stop: int, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:
+        shard = start // self.manifest.shard_rows
+        first = start - shard * self.manifest.shard_rows
+        names = self._names(names)
+        self.prefetch([shard], names)
+        local = np.arange(first, first + stop - start)
+        out: dict[str, Any] = {n: self._read_array_chunks(n, shard, None)[first:first + stop - start] for n in names}
+        self._verify_shard(shard, local, out)
+        return _maybe_torch(out, torch)
+
+    def read_indices(
+        self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False
+    ) -> dict[str, Any]:
         """Rows at ``indices`` (any order, repeats allowed), each chunk read and decoded once.
         TypeError for non-integer indices, IndexError for negative ones or ones past the end."""
         return self._refetching(lambda: self._read_indices(indices, names, torch))
 
-    def _read_indices(self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None, torch: bool) -> dict[str, Any]:
+    def _read_indices(
+        self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None, torch: bool
+    ) -> dict[str, Any]:
         idx = row_indices(indices, self.rows)
         names = self._names(names)
         S = self.manifest.shard_rows
-        out = {n: np.empty((idx.size, *self.specs[n].row_shape), dtype=dtypes.numpy_dtype(self.specs[n].dtype)) for n in names}
+        out = {
+            n: np.empty((idx.size, *self.specs[n].row_shape), dtype=dtypes.numpy_dtype(self.specs[n].dtype))
+            for n in names
+        }
         if idx.size == 0:
             return _maybe_torch(out, torch)
         shard_of = idx // S
@@ -365,7 +464,7 @@ class CacheReader:
         order = None if ascending else np.argsort(shard_of, kind="stable")  # positions grouped by shard, in order
         grouped = shard_of if order is None else shard_of[order]
         cuts = [0, *(np.flatnonzero(grouped[1:] != grouped[:-1]) + 1).tolist(), idx.size]
-        for a, b in zip(cuts[:-1], cuts[1:]):
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
             shard = int(grouped[a])
             positions: slice | np.ndarray = slice(a, b) if order is None else order[a:b]
             local = idx[positions] - shard * S
@@ -373,7 +472,9 @@ class CacheReader:
                 self._gather_rows(name, shard, local, out[name], positions)
         return _maybe_torch(out, torch)
 
-    def _gather_rows(self, name: str, shard: int, local: np.ndarray, dest: np.ndarray, positions: slice | np.ndarray) -> None:
+    def _gather_rows(
+        self, name: str, shard: int, local: np.ndarray, dest: np.ndarray, positions: slice | np.ndarray
+    ) -> None:
         """Verify rows ``local`` of ``shard`` (shard-local, as asked) and write them to ``dest[positions]``:
         one copy from the decoded chunks, no intermediate. ``positions`` is a slice when the rows ascend.
 
@@ -391,18 +492,35 @@ class CacheReader:
         rows = local if every else np.searchsorted(chunk_ids, local // C) * C + local % C  # rows of ``data``
         row_nbytes = max(1, dest.dtype.itemsize * int(np.prod(dest.shape[1:], dtype=np.int64)))
         if isinstance(positions, slice) and (local.size == 1 or bool(np.all(local[1:] - local[:-1] == 1))):
-            view = data[int(rows[0]):int(rows[0]) + local.size]
-            self._verify_rows(name, shard, local, view)
-            dest[positions] = view  # one bulk copy (faster than row by row or cache-sized blocks)
+            view = data[int(rows[0]) : int(rows[0]) + local.size]
+            target = dest[positions]
+            if VERIFY_THREADS < 2 or view.nbytes < _PARALLEL_VERIFY_BYTES:
+                self._verify_rows(name, shard, local, view)
+                target[...] = view  # one bulk copy (faster than row by row or cache-sized blocks)
+                return
+            self.row_digests(shard)  # read and checked once, before the threads use it
+            step = max(1, -(-len(view) // (2 * VERIFY_THREADS)))  # verify and copy in row blocks, on the threads
+            futures = [
+                _pool().submit(
+                    self._verify_and_copy, name, shard, local[a : a + step], view[a : a + step], target[a : a + step]
+                )
+                for a in range(0, len(view), step)
+            ]
+            for f in futures:  # the first bad row in the order asked raises
+                f.result()
             return
         self._verify_at(name, shard, local, data, rows)
         if isinstance(positions, slice):
             np.take(data, rows, axis=0, out=dest[positions], mode="clip")  # rows are in range: no buffered copy
         elif row_nbytes >= _ROW_LOOP_BYTES:
-            for p, r in zip(positions.tolist(), rows.tolist()):
+            for p, r in zip(positions.tolist(), rows.tolist(), strict=True):
                 dest[p] = data[r]
         else:
             dest[positions] = data[rows]
+
+    def _verify_and_copy(self, name: str, shard: int, local: np.ndarray, view: np.ndarray, target: np.ndarray) -> None:
+        self._verify_rows(name, shard, local, view)
+        target[...] = view  # numpy releases the GIL for a plain copy
 
     def _verify_at(self, name: str, shard: int, local: np.ndarray, data: np.ndarray, rows: np.ndarray) -> None:
         """Check rows ``rows`` of ``data`` (shard-local rows ``local``) against the row digests, each
@@ -420,19 +538,21 @@ class CacheReader:
             j = int(inverse.reshape(-1)[i])
             start, _ = self.shard_range(shard)
             raise ChecksumError(
-                "row does not match its digest", array=name, shard=shard, row=start + int(local[i]),
-                expected=f"{int(expected[j]):016x}", actual=f"{int(actual[j]):016x}",
+                "row does not match its digest",
+                array=name,
+                shard=shard,
+                row=start + int(local[i]),
+                expected=f"{int(expected[j]):016x}",
+                actual=f"{int(actual[j]):016x}",
             )
 
     def stored_nbytes(self, name: str) -> int:
         """Bytes the array's shard objects occupy in storage."""
-        from zarr.core.sync import sync
-
         spec = self.specs[name]
         total = 0
         for shard in range(self.num_shards):
             try:
-                total += int(sync(self._store.getsize(shard_key(name, len(spec.row_shape), shard))))
+                total += int(zarr_sync(self._store.getsize(shard_key(name, len(spec.row_shape), shard))))
             except FileNotFoundError:  # an all-fill shard is not stored at all
                 pass
         return total

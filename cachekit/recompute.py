@@ -92,17 +92,21 @@ def _pick_shards(num_shards: int, count: int | None, seed: int) -> list[int]:
 
 
 def recompute(location: str, teacher: str, *, shards: int | None = None, seed: int = 0, tolerance_ulps: int = 0,
-              force: bool = False, teacher_options: dict[str, Any] | None = None) -> RecomputeReport:
+              force: bool = False, teacher_options: dict[str, Any] | None = None,
+              storage_options: dict[str, Any] | None = None) -> RecomputeReport:
     """Rerun ``teacher`` on ``shards`` sampled shards (None: all) of the cache and compare its outputs.
 
-    ``teacher_options`` go to :func:`~cachekit.teachers.load_teacher` (``tokenizer``, ``ema``, ``unnorm_key``)."""
-    reader = CacheReader(location)
+    ``teacher_options`` go to :func:`~cachekit.teachers.load_teacher` (``tokenizer``, ``ema``, ``unnorm_key``);
+    ``storage_options`` to the cache's store (fsspec's for ``s3://``, cachekit's for ``http(s)://``)."""
+    reader = CacheReader(location, storage_options=storage_options)
     model = load_teacher(teacher, **(teacher_options or {}))
     mine, theirs = model.provenance(), reader.manifest.provenance.teacher
     mismatch = [k for k in ("family", "weights_digest", "config_digest") if getattr(mine, k) != getattr(theirs, k)]
     if mismatch and not force:
-        raise TeacherError(f"teacher {teacher} is not the teacher of {location}: its {', '.join(mismatch)} differ "
-                           f"(cache: {theirs.name}, weights {theirs.weights_digest[:16]}); pass --force to compare anyway")
+        raise TeacherError(
+            f"teacher {teacher} is not the teacher of {location}: its {', '.join(mismatch)} differ "
+            f"(cache: {theirs.name}, weights {theirs.weights_digest[:16]}); pass --force to compare anyway"
+        )
     with deterministic():  # the build's settings for this comparison only: the caller's come back after it
         targets = [n for n in reader.array_names if n.startswith("teacher/")]
         inputs = [n for n in reader.array_names if n.startswith("inputs/")]
@@ -119,11 +123,17 @@ def recompute(location: str, teacher: str, *, shards: int | None = None, seed: i
                 for n in targets:
                     got, want = to_numpy(out[n]), cached_out[n][sl]
                     if got.shape != want.shape or got.dtype != want.dtype:
-                        raise TeacherError(f"teacher {teacher} returns {n} as {got.shape} {got.dtype}, the cache holds {want.shape} {want.dtype}")
+                        raise TeacherError(
+                            f"teacher {teacher} returns {n} as {got.shape} {got.dtype}, the cache holds {want.shape} "
+                            f"{want.dtype}"
+                        )
                     d = ulps(got, want)
                     r = acc[n]
                     r.elements += d.size
                     r.differing += int(np.count_nonzero(d))
                     r.max_ulps = max(r.max_ulps, int(d.max(initial=0)))
-                    r.max_abs_diff = max(r.max_abs_diff, float(np.max(np.abs(got.astype(np.float64) - want.astype(np.float64)), initial=0.0)))
+                    r.max_abs_diff = max(
+                        r.max_abs_diff,
+                        float(np.max(np.abs(got.astype(np.float64) - want.astype(np.float64)), initial=0.0)),
+                    )
     return RecomputeReport(location, teacher, picked, tolerance_ulps, list(acc.values()), forced=bool(mismatch))

@@ -20,7 +20,6 @@ import os
 import random
 import re
 import ssl
-import sys
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -28,16 +27,20 @@ from collections.abc import AsyncIterator, Iterable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 from urllib.parse import quote, urlsplit
 
 import numpy as np
 import xxhash
+from pydantic import BeforeValidator, Field, field_validator, model_validator
+from pydantic_settings import SettingsConfigDict
+from zarr.abc.buffer import Buffer, BufferPrototype
 from zarr.abc.store import ByteRequest, OffsetByteRequest, RangeByteRequest, Store
-from zarr.core.buffer import Buffer, BufferPrototype
 
+from .compat import only_the_list_holds
 from .diskcache import DiskCache
-from .errors import CacheNotFoundError, ChecksumError, ConfigError, IncompleteCacheError, RemoteError
+from .errors import CacheNotFoundError, ChecksumError, IncompleteCacheError, RemoteError
+from .options import EnvOptions, Size
 
 __all__ = ["ENV_CACHE_BYTES", "ENV_CACHE_DIR", "ENV_TOKEN", "ENV_TOKEN_FILE", "DiskCache", "RemoteOptions",
            "RemoteStats", "RemoteStore"]
@@ -47,67 +50,97 @@ ENV_TOKEN, ENV_TOKEN_FILE = "CACHEKIT_TOKEN", "CACHEKIT_TOKEN_FILE"
 ENV_CACHE_DIR, ENV_CACHE_BYTES = "CACHEKIT_CACHE_DIR", "CACHEKIT_CACHE_BYTES"
 DIGEST_HEADER, FINGERPRINT_HEADER = "x-cachekit-digest", "x-cachekit-fingerprint"
 _RETRY_STATUS = {408, 429, 500, 502, 503, 504}
-_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
-_OPTIONS = ("token", "token_file", "headers", "retries", "backoff", "backoff_max", "parallel", "memory_bytes",
-            "cache_dir", "cache_bytes", "timeout")
 
 
-@dataclass(frozen=True)
-class RemoteOptions:
-    """A :class:`RemoteStore`'s settings: ``storage_options`` keys, else environment variables."""
+def _not_bool(value: Any) -> Any:
+    if isinstance(value, bool):  # pydantic's lax mode reads True as 1: a flag given where a number belongs
+        raise ValueError(f"must be a number, got {value!r}")
+    return value
 
-    token: str | None = None  # ``token`` or ``token_file``; else $CACHEKIT_TOKEN or $CACHEKIT_TOKEN_FILE
-    headers: Mapping[str, str] = field(default_factory=dict)  # ``headers``: extra request headers (as fsspec)
-    retries: int = 5  # ``retries``: tries per request in all (1: no retry)
-    backoff: float = 0.1  # ``backoff``: seconds before the second try, doubled before each further one
-    backoff_max: float = 2.0  # ``backoff_max``: the longest wait between two tries (before jitter)
-    parallel: int = 4  # ``parallel``: threads fetching announced whole objects at once
-    memory_bytes: int = 128 << 20  # ``memory_bytes``: objects kept after a read (LRU); idle receive buffers
-    cache_dir: Path | None = None  # ``cache_dir``, else $CACHEKIT_CACHE_DIR: the disk cache (None: none)
-    cache_bytes: int = 64 << 30  # ``cache_bytes``, else $CACHEKIT_CACHE_BYTES ("200G" works): its size limit
-    timeout: float = 60.0  # ``timeout``: seconds a connection may stay silent before the try fails
+
+_Number = BeforeValidator(_not_bool)
+
+
+class _UnreadableTokenFile(str):
+    """A token file that could not be read: kept as the value of ``token_file`` so that its field
+    reports it beside every other problem."""
+
+    reason = ""
+
+
+class RemoteOptions(EnvOptions):
+    """A :class:`RemoteStore`'s settings: ``storage_options`` keys, else ``CACHEKIT_*`` environment variables."""
+
+    model_config = SettingsConfigDict(env_prefix="CACHEKIT_", frozen=True)
+    _env_fields = frozenset({"token", "token_file", "cache_dir", "cache_bytes"})
+    _unknown = "unknown storage option for an http(s) cache:"
+
+    token: str | None = None
+    """``token`` or the contents of ``token_file``; else $CACHEKIT_TOKEN or the file $CACHEKIT_TOKEN_FILE names."""
+    token_file: Path | None = None
+    """File holding the bearer token (surrounding whitespace stripped), read when ``token`` is not given."""
+    headers: dict[str, str] = Field(default_factory=dict)
+    """Extra request headers (as fsspec's ``headers``)."""
+    retries: Annotated[int, _Number, Field(ge=1)] = 5
+    """Tries per request in all (1: no retry)."""
+    backoff: Annotated[float, _Number, Field(ge=0)] = 0.1
+    """Seconds before the second try, doubled before each further one."""
+    backoff_max: Annotated[float, _Number, Field(ge=0)] = 2.0
+    """The longest wait between two tries (before jitter)."""
+    parallel: Annotated[int, _Number, Field(ge=1)] = 4
+    """Threads fetching announced whole objects at once."""
+    memory_bytes: Size = 128 << 20
+    """Objects kept after a read (LRU); idle receive buffers."""
+    cache_dir: Path | None = None
+    """The disk cache (None: none); else $CACHEKIT_CACHE_DIR."""
+    cache_bytes: Size = 64 << 30
+    """The disk cache's size limit ("200G" works); else $CACHEKIT_CACHE_BYTES."""
+    timeout: Annotated[float, _Number, Field(ge=0.001)] = 60.0
+    """Seconds a connection may stay silent before the try fails."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _read_token_file(cls, data: Any) -> Any:
+        if isinstance(data, dict) and data.get("token") is None and data.get("token_file"):
+            path = Path(str(data["token_file"])).expanduser()
+            try:
+                data = {**data, "token": path.read_text().strip()}
+            except OSError as e:
+                bad = _UnreadableTokenFile(path)
+                bad.reason = str(e.strerror or e)
+                data = {**data, "token_file": bad}
+        return data
+
+    @field_validator("token_file", mode="before")
+    @classmethod
+    def _token_file_was_read(cls, value: Any) -> Any:
+        if isinstance(value, _UnreadableTokenFile):
+            raise ValueError(f"token file {value} cannot be read ({value.reason})")
+        return value
+
+    @field_validator("token")
+    @classmethod
+    def _token_is_sendable(cls, token: str | None) -> str | None:
+        if token is not None and (not token or any(not 0x21 <= ord(c) <= 0x7E for c in token)):
+            raise ValueError("the bearer token is empty or holds whitespace or non-ASCII characters")
+        return token
+
+    @field_validator("cache_dir")
+    @classmethod
+    def _expand(cls, path: Path | None) -> Path | None:
+        return path.expanduser() if path is not None else None
 
     @classmethod
     def parse(cls, options: Mapping[str, Any] | None, environ: Mapping[str, str] | None = None) -> RemoteOptions:
-        """The options from ``storage_options`` and the environment; ConfigError lists every problem."""
-        opts, env = dict(options or {}), os.environ if environ is None else environ
-        problems = [f"unknown storage option {k!r} for an http(s) cache (known: {', '.join(_OPTIONS)})"
-                    for k in opts if k not in _OPTIONS]
-        token, token_file = opts.get("token"), opts.get("token_file")
-        if token is None and token_file is None:
-            token, token_file = env.get(ENV_TOKEN) or None, env.get(ENV_TOKEN_FILE) or None
-        try:
-            token = Path(token_file).expanduser().read_text().strip() if token is None and token_file else token
-        except OSError as e:
-            problems.append(f"token file {token_file} cannot be read ({e.strerror or e})")
-        if token is not None and (not token or any(not 0x21 <= ord(c) <= 0x7E for c in str(token))):
-            problems.append("the bearer token is empty or holds whitespace or non-ASCII characters")
-        d = cls()
+        """The options from ``storage_options`` and the environment; ConfigError lists every problem.
 
-        def number(key: str, kind: type, lo: float, default: Any, env_key: str = "") -> Any:
-            raw = opts.get(key, env.get(env_key) if env_key else None)
-            m = re.fullmatch(r"\s*(\d+)\s*([kmgt]?)i?b?\s*", raw.lower()) if kind is int and isinstance(raw, str) else None
-            try:
-                value = default if raw in (None, "") else int(m[1]) * _UNITS[m[2]] if m else kind(raw)
-                if isinstance(raw, bool) or value < lo:
-                    raise ValueError
-                return value
-            except (TypeError, ValueError):
-                problems.append(f"{key} must be a number >= {lo}, got {raw!r}")
-                return default
-
-        cache_dir = opts.get("cache_dir", env.get(ENV_CACHE_DIR) or None)
-        if not isinstance(headers := opts.get("headers") or {}, Mapping):
-            problems.append(f"headers must be a mapping, got {type(headers).__name__}")
-            headers = {}
-        out = cls(token=token, headers=dict(headers), retries=number("retries", int, 1, d.retries),
-                  backoff=number("backoff", float, 0, d.backoff), backoff_max=number("backoff_max", float, 0, d.backoff_max),
-                  parallel=number("parallel", int, 1, d.parallel), timeout=number("timeout", float, 0.001, d.timeout),
-                  memory_bytes=number("memory_bytes", int, 0, d.memory_bytes), cache_dir=Path(cache_dir).expanduser()
-                  if cache_dir else None, cache_bytes=number("cache_bytes", int, 0, d.cache_bytes, ENV_CACHE_BYTES))
-        if problems:
-            raise ConfigError(problems)
-        return out
+        A ``token`` or ``token_file`` option replaces both token variables; a key set to None (or
+        ``""``) means its default, as if absent."""
+        opts = {k: v for k, v in (options or {}).items() if v is not None and v != ""}
+        env = cls.env_values(environ)
+        if "token" in opts or "token_file" in opts:
+            env = {k: v for k, v in env.items() if k not in ("token", "token_file")}
+        return cls(**{**env, **opts})
 
     def delay(self, failures: int) -> float:
         """Seconds to wait after ``failures`` failed tries (jittered, so clients do not retry in step)."""
@@ -129,18 +162,23 @@ class _Retry(Exception):
     """A failed try worth another one; a digest mismatch adds (expected, actual) as a second argument."""
 
 
-_Response = NamedTuple("_Response", [("status", int), ("headers", http.client.HTTPMessage), ("body", np.ndarray)])
+class _Response(NamedTuple):
+    status: int
+    headers: http.client.HTTPMessage
+    body: np.ndarray
 
 
 class _Buffers:
-    """Receive buffers of >= 1 MiB, reused once no numpy view holds them: fresh pages cost 3x the CPU."""
+    """Receive buffers of >= 1 MiB, reused once no numpy view holds them (:func:`~cachekit.compat.only_the_list_holds`):
+    fresh pages cost more CPU than the receive itself (docs/performance.md, "Remote client")."""
 
     def __init__(self, idle_limit: int):
-        self.idle_limit, self.bufs, self.lock = idle_limit, [], threading.Lock()
+        self.bufs: list[np.ndarray] = []
+        self.idle_limit, self.lock = idle_limit, threading.Lock()
 
     def take(self, n: int) -> np.ndarray:
         with self.lock:
-            idle = [i for i in range(len(self.bufs)) if sys.getrefcount(self.bufs[i]) <= 2]  # the list's, the call's
+            idle = [i for i in range(len(self.bufs)) if only_the_list_holds(self.bufs, i)]
             if fit := [i for i in idle if n <= self.bufs[i].size <= n + n // 2]:
                 return self.bufs[fit[0]][:n]
             spare = sum(self.bufs[i].size for i in idle) + n
@@ -219,7 +257,8 @@ class RemoteStore(Store):
         self._check_writable()
 
     async def list(self) -> AsyncIterator[str]:  # no listing (supports_listing): nothing
-        for k in ():
+        empty: tuple[str, ...] = ()
+        for k in empty:
             yield k
 
     def list_prefix(self, prefix: str) -> AsyncIterator[str]:
@@ -383,7 +422,8 @@ class RemoteStore(Store):
             except (OSError, http.client.HTTPException) as e:
                 self._drop()
                 if isinstance(e, ssl.SSLCertVerificationError):  # no retry will make it trusted
-                    hint = "" if e.verify_code == 62 else "; set SSL_CERT_FILE to a CA bundle that signs it"  # 62: wrong host
+                    # 62: wrong host
+                    hint = "" if e.verify_code == 62 else "; set SSL_CERT_FILE to a CA bundle that signs it"
                     raise _final(RemoteError(f"{self.url}: the server's TLS certificate is not trusted "
                                              f"({e.verify_message}){hint}", usage=True), 1) from None
                 if not reused:  # a reused connection may just have been closed by the server while idle
@@ -446,7 +486,9 @@ class RemoteStore(Store):
 
     def _gave_up(self, key: str, e: _Retry, attempts: int) -> Exception:
         name, sep, rest = key.partition("/c/")
-        where = {"array": name, "shard": int(rest.split("/")[0])} if sep and rest.split("/")[0].isdigit() else {}
+        where: dict[str, Any] = {}
+        if sep and rest.split("/")[0].isdigit():
+            where = {"array": name, "shard": int(rest.split("/")[0])}
         if len(e.args) > 1:
             err: Exception = ChecksumError(f"{self.url}{key}: all {attempts} downloads differ from the server's digest "
                                            "(damaged in transit?)", expected=e.args[1][0], actual=e.args[1][1], **where)

@@ -141,7 +141,7 @@ class _HasLayout(Protocol):
     def sampling_layout(self) -> SamplingLayout: ...
 
 
-class PlannedBatch(list):  # noqa: FURB189  (a list, so DataLoader and default fetchers treat it as indices)
+class PlannedBatch(list):  # a list, so DataLoader and default fetchers treat it as indices
     """The dataset positions of one batch, plus caching hints for the dataset.
 
     ``stream`` is the worker stream it belongs to; ``hold`` the shards that stream uses again after
@@ -153,8 +153,14 @@ class PlannedBatch(list):  # noqa: FURB189  (a list, so DataLoader and default f
     they just get no caching.
     """
 
-    def __init__(self, positions: Sequence[int], stream: int, hold: frozenset[int], need: dict[int, list[int]] | None = None,
-                 run: int = 0):
+    def __init__(
+        self,
+        positions: Sequence[int],
+        stream: int,
+        hold: frozenset[int],
+        need: dict[int, list[int]] | None = None,
+        run: int = 0,
+    ):
         super().__init__(positions)
         self.stream = stream
         self.hold = hold
@@ -234,8 +240,14 @@ def plan_epoch(
     nw = max(1, num_workers)
     stream_rows = [int(sizes[j::nw].sum()) for j in range(nw)]
     bounds = np.concatenate([[0], np.cumsum(stream_rows)])
-    plan = EpochPlan(batches=[np.empty(0, np.int64)] * nb, streams=[i % nw for i in range(nb)], holds=[frozenset()] * nb,
-                     needs=[{} for _ in range(nb)], padded=padded, dropped=dropped)
+    plan = EpochPlan(
+        batches=[np.empty(0, np.int64)] * nb,
+        streams=[i % nw for i in range(nb)],
+        holds=[frozenset()] * nb,
+        needs=[{} for _ in range(nb)],
+        padded=padded,
+        dropped=dropped,
+    )
     for j in range(nw):
         rows = block[bounds[j]:bounds[j + 1]]
         ids = list(range(j, nb, nw))
@@ -243,7 +255,11 @@ def plan_epoch(
             continue
         # 5. shuffle within a sliding window of window_shards shard runs
         if shuffle and rows.size:
-            rows = rows[_sliding_window_order(shard_of[rows], window_shards, random_keys(rows.size, seed, epoch, TAG_WINDOWS, rank, j))]
+            rows = rows[
+                _sliding_window_order(
+                    shard_of[rows], window_shards, random_keys(rows.size, seed, epoch, TAG_WINDOWS, rank, j)
+                )
+            ]
         cuts = np.cumsum(sizes[ids])[:-1]
         parts = np.split(rows, cuts)
         for i, part in zip(ids, parts, strict=True):
@@ -289,7 +305,9 @@ def _hold_hints(plan: EpochPlan, ids: list[int], parts: list[np.ndarray], shard_
     order = np.argsort(sh, kind="stable")
     rows, sh = rows[order], sh[order]
     cuts = np.flatnonzero(np.diff(sh)) + 1
-    of_shard = dict(zip(sh[np.concatenate([[0], cuts])].tolist(), np.split(rows, cuts), strict=True)) if rows.size else {}
+    of_shard = (
+        dict(zip(sh[np.concatenate([[0], cuts])].tolist(), np.split(rows, cuts), strict=True)) if rows.size else {}
+    )
     holds: list[set[int]] = [set() for _ in ids]
     for s, t0 in first.items():
         t1 = last[s]
@@ -322,8 +340,12 @@ class CacheSampler(Sampler[list[int]]):
         if rank is None:
             rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
         problems = []
-        for name, v, lo in (("batch_size", batch_size, 1), ("window_shards", window_shards, 1), ("num_workers", num_workers, 0),
-                            ("world_size", world_size, 1)):
+        for name, v, lo in (
+            ("batch_size", batch_size, 1),
+            ("window_shards", window_shards, 1),
+            ("num_workers", num_workers, 0),
+            ("world_size", world_size, 1),
+        ):
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 problems.append(f"{name} must be an integer >= {lo}, got {v!r}")
         if isinstance(world_size, int) and isinstance(rank, int) and not 0 <= rank < world_size:
@@ -379,9 +401,16 @@ class CacheSampler(Sampler[list[int]]):
 
     def _config(self) -> dict[str, Any]:
         return {
-            "fingerprint": self.layout.fingerprint, "rows": self.rows, "selection": self.layout.selection,
-            "seed": self.seed, "shuffle": self.shuffle, "window_shards": self.window_shards, "batch_size": self.batch_size,
-            "world_size": self.world_size, "num_workers": self.num_workers, "drop_last": self.drop_last,
+            "fingerprint": self.layout.fingerprint,
+            "rows": self.rows,
+            "selection": self.layout.selection,
+            "seed": self.seed,
+            "shuffle": self.shuffle,
+            "window_shards": self.window_shards,
+            "batch_size": self.batch_size,
+            "world_size": self.world_size,
+            "num_workers": self.num_workers,
+            "drop_last": self.drop_last,
             "drop_last_batch": self.drop_last_batch,
         }
 
@@ -392,7 +421,9 @@ class CacheSampler(Sampler[list[int]]):
         restores every rank (``rank`` is recorded for information only).
         """
         if not _is_int(batches_consumed) or not 0 <= batches_consumed <= len(self):
-            raise ConfigError(f"batches_consumed {batches_consumed!r} is not an integer in 0..{len(self)} (batches per epoch)")
+            raise ConfigError(
+                f"batches_consumed {batches_consumed!r} is not an integer in 0..{len(self)} (batches per epoch)"
+            )
         return {"kind": STATE_KIND, "version": STATE_VERSION, **self._config(), "rank": self.rank, "epoch": self.epoch,
                 "batches_consumed": int(batches_consumed)}
 
@@ -404,7 +435,10 @@ class CacheSampler(Sampler[list[int]]):
         and :class:`ConfigError` for something that is not a sampler state at all.
         """
         if not isinstance(state, dict) or state.get("kind") != STATE_KIND:
-            raise ConfigError(f"not a {STATE_KIND} state (kind {state.get('kind') if isinstance(state, dict) else type(state).__name__!r})")
+            raise ConfigError(
+                f"not a {STATE_KIND} state (kind "
+                f"{state.get('kind') if isinstance(state, dict) else type(state).__name__!r})"
+            )
         if state.get("version") != STATE_VERSION:
             raise ConfigError(f"sampler state version {state.get('version')!r}, this cachekit reads {STATE_VERSION}")
         mine = self._config()
@@ -423,7 +457,9 @@ class CacheSampler(Sampler[list[int]]):
             raise ResumeMismatchError("sampler state does not match this sampler: " + "; ".join(problems))
         epoch, k = state["epoch"], state["batches_consumed"]
         if not _is_int(epoch) or not _is_int(k) or epoch < 0 or not 0 <= k <= len(self):
-            raise ConfigError(f"sampler state has epoch {epoch!r}, batches_consumed {k!r} (0..{len(self)} batches per epoch)")
+            raise ConfigError(
+                f"sampler state has epoch {epoch!r}, batches_consumed {k!r} (0..{len(self)} batches per epoch)"
+            )
         self.epoch, self._start = epoch, k
 
     @property
@@ -440,7 +476,9 @@ def _is_int(v: Any) -> bool:
 # -- shuffle quality ------------------------------------------------------------------------------
 
 
-def shuffle_quality(order: Sequence[int] | np.ndarray, batch_size: int | None = None, group_rows: int | None = None) -> dict[str, float]:
+def shuffle_quality(
+    order: Sequence[int] | np.ndarray, batch_size: int | None = None, group_rows: int | None = None
+) -> dict[str, float]:
     """How close a delivered row order is to a uniform shuffle (1.0 = as a uniform shuffle, 0 = none).
 
     ``order`` lists the rows in delivery order (a permutation of ``range(n)``).
@@ -463,10 +501,20 @@ def shuffle_quality(order: Sequence[int] | np.ndarray, batch_size: int | None = 
     if batch_size and group_rows:
         groups = order // group_rows
         nb = n // batch_size
-        distinct = np.mean([np.unique(groups[b * batch_size:(b + 1) * batch_size]).size for b in range(nb)]) if nb else 0.0
+        distinct = (
+            np.mean([np.unique(groups[b * batch_size : (b + 1) * batch_size]).size for b in range(nb)]) if nb else 0.0
+        )
         g = -(-n // group_rows)
         # expected distinct groups in a uniform sample of batch_size rows without replacement (equal groups)
-        p_absent = math.exp(math.lgamma(n - group_rows + 1) + math.lgamma(n - batch_size + 1)
-                            - math.lgamma(n - group_rows - batch_size + 1) - math.lgamma(n + 1)) if n - group_rows >= batch_size else 0.0
+        p_absent = (
+            math.exp(
+                math.lgamma(n - group_rows + 1)
+                + math.lgamma(n - batch_size + 1)
+                - math.lgamma(n - group_rows - batch_size + 1)
+                - math.lgamma(n + 1)
+            )
+            if n - group_rows >= batch_size
+            else 0.0
+        )
         out["batch_groups"] = float(distinct / (g * (1 - p_absent))) if nb else 1.0
     return out

@@ -1,7 +1,8 @@
 """Decoding Zarr v3 shard objects without zarr-python's per-chunk machinery: the hot read path.
 
 zarr-python is the format's reference (the writer uses it, and any reader may), but its async
-per-chunk pipeline reads OFT-shaped rows at ~0.5-1k rows/s on two cores. For the codec chains
+per-chunk pipeline is where its reads spend their time (docs/performance.md, "What limits each read
+path"). For the codec chains
 cachekit writes -- ``sharding_indexed`` with the index at the end protected by ``crc32c``, inner
 chunks ``bytes`` (little-endian) optionally followed by one blosc or zstd compressor -- this module
 reads a shard as one object, checks its index's crc32c (google-crc32c, as zarr does) and decodes the
@@ -88,7 +89,9 @@ def fast_layout(meta: dict[str, Any], dtype: np.dtype) -> ShardLayout | None:
     )
 
 
-def parse_index(index_bytes: bytes | memoryview | np.ndarray, layout: ShardLayout, *, array: str, shard: int) -> np.ndarray:
+def parse_index(
+    index_bytes: bytes | memoryview | np.ndarray, layout: ShardLayout, *, array: str, shard: int
+) -> np.ndarray:
     """The (chunks, 2) uint64 offsets/lengths of a shard index, after checking its crc32c."""
     raw = np.frombuffer(index_bytes, dtype=np.uint8)
     if raw.size != layout.index_nbytes:
@@ -96,7 +99,9 @@ def parse_index(index_bytes: bytes | memoryview | np.ndarray, layout: ShardLayou
     body, crc = raw[:-4], int(np.frombuffer(raw[-4:], "<u4")[0])
     actual = google_crc32c.value(body.tobytes())
     if actual != crc:
-        raise ChecksumError("shard index fails its crc32c", array=array, shard=shard, expected=f"{crc:08x}", actual=f"{actual:08x}")
+        raise ChecksumError(
+            "shard index fails its crc32c", array=array, shard=shard, expected=f"{crc:08x}", actual=f"{actual:08x}"
+        )
     # a copy: a view would keep the whole shard object (a mapping or a download) alive while cached
     return np.frombuffer(body, dtype="<u8").reshape(layout.chunks_per_shard, 2).copy()
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,11 +21,20 @@ import numpy as np
 import torch
 import xxhash
 
+from .compat import dataset_video_backend
 from .errors import DatasetError
 from .teachers.base import SourceRow, Teacher
 
-__all__ = ["DEFAULT_KEYS", "VIDEO_BACKENDS", "PreparedRows", "Source", "check_video_backend", "hub_offline", "open_source",
-           "parse_key_overrides"]
+__all__ = [
+    "DEFAULT_KEYS",
+    "VIDEO_BACKENDS",
+    "PreparedRows",
+    "Source",
+    "check_video_backend",
+    "hub_offline",
+    "open_source",
+    "parse_key_overrides",
+]
 
 #: The video backends lerobot 0.6 decodes with (its "video_reader" is a deprecated alias of pyav).
 VIDEO_BACKENDS = ("torchcodec", "pyav")
@@ -144,7 +152,7 @@ def _open_lerobot(repo_id: str, root: str | None, revision: str | None, episodes
         with hub_offline():
             return LeRobotDataset(repo_id, root=root, revision=revision, episodes=episodes, delta_timestamps=delta,
                                   return_uint8=True, video_backend=video_backend)
-    except Exception as e:  # a damaged parquet: datasets' DatasetGenerationError, pyarrow's ArrowInvalid, ...
+    except Exception as e:  # noqa: BLE001  (a damaged parquet: DatasetGenerationError, ArrowInvalid, ...)
         raise _unreadable(Path(root or "."), "data", e) from None
 
 
@@ -154,12 +162,14 @@ def _unreadable(root: Path, sub: str, e: BaseException) -> DatasetError:
     import pyarrow.parquet as pq
 
     if _is_offline_refusal(e):
-        return DatasetError(f"{root} is not a complete LeRobot v3 dataset: lerobot asked the Hugging Face Hub for missing "
-                            f"files under {sub}/ (builds never download): {_first_line(e)}")
+        return DatasetError(
+            f"{root} is not a complete LeRobot v3 dataset: lerobot asked the Hugging Face Hub for missing "
+            f"files under {sub}/ (builds never download): {_first_line(e)}"
+        )
     for path in sorted((root / sub).glob("**/*.parquet")):
         try:
             pq.read_table(path)  # reads and decompresses every page: damage anywhere in the file shows here
-        except Exception as bad:
+        except Exception as bad:  # noqa: BLE001  (any failure to read it: this file is the damage)
             rel = path.relative_to(root)
             held = _episodes_in(root, rel) if sub == "data" else None
             eps = f" (episodes {held[0]}-{held[-1]}, all frames)" if held else ""
@@ -179,7 +189,7 @@ def _episodes_in(root: Path, rel: Path) -> list[int] | None:
             out += [e for e, c, f in zip(t["episode_index"], t["data/chunk_index"], t["data/file_index"], strict=True)
                     if c == chunk and f == file]
         return sorted(out) or None
-    except Exception:
+    except Exception:  # noqa: BLE001  (only a hint for the message: unknown is fine)
         return None
 
 
@@ -214,8 +224,10 @@ def _check_files(root: Path, meta: Any, chosen: Sequence[int], info: dict[str, A
     """Every data and video file of the chosen episodes must be here (lerobot would download it)."""
     want = int(info.get("total_episodes", len(meta.episodes)) or 0)
     if len(meta.episodes) < want:
-        raise DatasetError(f"{root} is not a complete LeRobot v3 dataset: meta/episodes/ describes {len(meta.episodes)} "
-                           f"of the {want} episodes meta/info.json counts (a missing meta/episodes/*.parquet file?)")
+        raise DatasetError(
+            f"{root} is not a complete LeRobot v3 dataset: meta/episodes/ describes {len(meta.episodes)} "
+            f"of the {want} episodes meta/info.json counts (a missing meta/episodes/*.parquet file?)"
+        )
     for ep in chosen:
         paths = [meta.get_data_file_path(ep)] + [meta.get_video_file_path(ep, k) for k in meta.video_keys]
         for rel in paths:
@@ -241,8 +253,16 @@ def _find_root(dataset: str, root: str | None) -> tuple[str, Path]:
     return repo_id, root_path
 
 
-def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_overrides: Mapping[str, str] | None = None,
-                episodes: list[int] | None = None, revision: str | None = None, video_backend: str | None = None) -> Source:
+def open_source(
+    dataset: str,
+    teacher: Teacher,
+    *,
+    root: str | None = None,
+    key_overrides: Mapping[str, str] | None = None,
+    episodes: list[int] | None = None,
+    revision: str | None = None,
+    video_backend: str | None = None,
+) -> Source:
     """Validate ``dataset`` for ``teacher`` and return the :class:`Source` a build reads.
 
     Every problem found in the metadata is reported at once; the value checks (finite actions and
@@ -252,7 +272,10 @@ def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_
     info = json.loads((root_path / "meta" / "info.json").read_text())
     version = str(info.get("codebase_version", "?"))
     if not version.startswith("v3"):
-        raise DatasetError(f"{root_path} is LeRobot {version}, cachekit reads v3.x datasets (convert it with lerobot's v2.1->v3.0 script)")
+        raise DatasetError(
+            f"{root_path} is LeRobot {version}, cachekit reads v3.x datasets (convert it with lerobot's v2.1->v3.0 "
+            "script)"
+        )
     repo_id = repo_id or f"local/{root_path.name}"
     features: dict[str, Any] = info.get("features", {})
     spec = teacher.spec
@@ -275,7 +298,9 @@ def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_
     for role in spec.cameras:
         f = features.get(key_map.get(role, ""), {})
         if f and (f.get("dtype") not in ("video", "image") or len(f.get("shape", ())) != 3):
-            problems.append(f"{key_map[role]} ({role}) is {f.get('dtype')} {f.get('shape')}, expected an RGB image or video")
+            problems.append(
+                f"{key_map[role]} ({role}) is {f.get('dtype')} {f.get('shape')}, expected an RGB image or video"
+            )
     for role, dim in (("state", spec.state_dim), ("action", spec.action_dim)):
         if role in key_map:
             shape = tuple(features[key_map[role]].get("shape", ()))
@@ -291,7 +316,7 @@ def open_source(dataset: str, teacher: Teacher, *, root: str | None = None, key_
     try:
         with hub_offline():
             meta = LeRobotDatasetMetadata(repo_id, root=root_path, revision=revision)
-    except Exception as e:  # a damaged meta/*.parquet or info.json lerobot refuses
+    except Exception as e:  # noqa: BLE001  (a damaged meta/*.parquet or info.json lerobot refuses)
         raise _unreadable(root_path, "meta", e) from None
     lengths = {int(e): int(n) for e, n in zip(meta.episodes["episode_index"], meta.episodes["length"], strict=True)}
     chosen = episodes if episodes is not None else sorted(lengths)
@@ -349,7 +374,7 @@ class PreparedRows(torch.utils.data.Dataset):
             item = self.source.dataset()[i]
         except DatasetError:
             raise
-        except Exception as e:  # a truncated video, a damaged parquet page: name episode, frame and file
+        except Exception as e:  # noqa: BLE001  (a truncated video, a damaged parquet page: name episode, frame, file)
             raise self._row_error(i, e) from None
         km = self.source.key_map
         images = {}
@@ -365,7 +390,7 @@ class PreparedRows(torch.utils.data.Dataset):
         row = SourceRow(images=images, state=state, actions=actions, action_is_pad=pad, task=str(item["task"]),
                         episode_index=int(item["episode_index"]), frame_index=int(item["frame_index"]),
                         index=int(item["index"]), task_index=int(item["task_index"]))
-        out = self.teacher.prepare(row)
+        out: dict[str, Any] = self.teacher.prepare(row)  # plus numpy scalars
         out["index/episode_index"] = np.int64(row.episode_index)
         out["index/frame_index"] = np.int64(row.frame_index)
         out["index/source_row"] = np.int64(row.index)
@@ -391,7 +416,7 @@ class PreparedRows(torch.utils.data.Dataset):
             ep, frame, ts = int(row["episode_index"]), int(row["frame_index"]), float(row["timestamp"])
             where = f"episode {ep}, frame {frame}"
             culprit = _failing_video(ds, ep, ts) or str(ds.meta.get_data_file_path(ep))
-        except Exception:  # the parquet row itself is unreadable: name the data files
+        except Exception:  # noqa: BLE001  (the parquet row itself is unreadable: name the data files)
             culprit = culprit or "data/ (parquet)"
         return DatasetError(f"dataset {root}: cannot read {where} from {culprit}: {type(e).__name__}: {_first_line(e)}")
 
@@ -404,8 +429,9 @@ def _failing_video(ds: Any, ep: int, ts: float) -> str | None:
         rel = ds.meta.get_video_file_path(ep, key)
         start = float(ds.meta.episodes[ep][f"videos/{key}/from_timestamp"])
         try:
-            decode_video_frames(Path(ds.root) / rel, [start + ts], ds.tolerance_s, ds._video_backend, return_uint8=True)
-        except Exception:
+            decode_video_frames(Path(ds.root) / rel, [start + ts], ds.tolerance_s, dataset_video_backend(ds),
+                                return_uint8=True)
+        except Exception:  # noqa: BLE001  (the frame does not decode: this file is the damage)
             return str(rel)
     return None
 

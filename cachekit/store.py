@@ -32,13 +32,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import zarr
 from zarr.abc.store import ByteRequest, RangeByteRequest, Store, SuffixByteRequest
-from zarr.core.buffer import default_buffer_prototype
-from zarr.core.sync import sync
+from zarr.buffer import default_buffer_prototype
 from zarr.storage import FsspecStore, LocalStore
 
-from . import dtypes as _dtypes  # noqa: F401  (registers bfloat16 with zarr)
+from . import dtypes as _dtypes  # also registers bfloat16 with zarr
 from .codecs import zarr_compressors
-from .errors import StorageError
+from .compat import zarr_sync as sync  # zarr.core.sync: internal to zarr
+from .errors import ConfigError, StorageError
 from .remote import RemoteStore
 from .schemas import ArraySpec
 
@@ -57,6 +57,7 @@ __all__ = [
     "is_url",
     "iter_shards",
     "open_store",
+    "parse_storage_options",
     "shard_key",
     "storage_error",
     "stray_keys",
@@ -133,7 +134,42 @@ def is_url(location: str | os.PathLike[str]) -> bool:
     return "://" in str(location)
 
 
-def open_store(location: str | os.PathLike[str], *, read_only: bool, storage_options: dict[str, Any] | None = None) -> Store:
+def parse_storage_options(pairs: Iterable[str] = (), file: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Storage options from the CLI: the JSON object in ``file``, then each ``KEY=VALUE`` of ``pairs``
+    (a later key replaces an earlier one). A value is read as JSON when it parses (``retries=8``,
+    ``client_kwargs={"region_name": "eu-west-1"}``, ``anon=true``), else kept as a string
+    (``endpoint_url=http://127.0.0.1:9000``). ConfigError lists every malformed item."""
+    out: dict[str, Any] = {}
+    problems = []
+    if file is not None:
+        try:
+            loaded = json.loads(Path(file).expanduser().read_text())
+        except OSError as e:
+            problems.append(f"--storage-options {file} cannot be read ({e.strerror or e})")
+        except ValueError as e:
+            problems.append(f"--storage-options {file} is not JSON ({e})")
+        else:
+            if isinstance(loaded, dict):
+                out.update(loaded)
+            else:
+                problems.append(f"--storage-options {file} must hold a JSON object, got {type(loaded).__name__}")
+    for item in pairs:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            problems.append(f"--storage-option expects KEY=VALUE, got {item!r}")
+            continue
+        try:
+            out[key.strip()] = json.loads(value)
+        except ValueError:
+            out[key.strip()] = value
+    if problems:
+        raise ConfigError(problems)
+    return out
+
+
+def open_store(
+    location: str | os.PathLike[str], *, read_only: bool, storage_options: dict[str, Any] | None = None
+) -> Store:
     """A zarr store for ``location``: ``LocalStore`` for paths, ``RemoteStore`` for reading ``http(s)://``,
     ``FsspecStore`` for other URLs."""
     loc = str(location)

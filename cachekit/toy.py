@@ -12,7 +12,9 @@ Features: ``observation.images.image`` and ``observation.images.wrist_image`` (v
 ``observation.state`` (float32, 8) and ``action`` (float32, 7, LIBERO's
 ``[dx, dy, dz, droll, dpitch, dyaw, gripper]``). Build one from the command line with::
 
-    python -m cachekit.toy /tmp/toy --episodes 8 --seed 0
+    cachekit toy-dataset /tmp/toy --episodes 8 --seed 0
+
+(``python -m cachekit.toy``, once a second command line with other flags, now only says so.)
 
 Coordinates: world ``x`` grows to the right, ``y`` upwards; in an ``S x S`` agent view the centre of
 pixel ``(row, col)`` is at ``x = -1 + (col + 0.5) * 2 / S``, ``y = 1 - (row + 0.5) * 2 / S``.
@@ -20,14 +22,12 @@ pixel ``(row, col)`` is at ``x = -1 + (col + 0.5) * 2 / S``, ``y = 1 - (row + 0.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import shutil
-import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -249,7 +249,9 @@ class ToyEnv:
         wy = self.position[1] + self._gy / WRIST_ZOOM
         wrist = self._render_scene(wx, wy)
         self._draw_end_effector(wrist, wx, wy)
-        state = np.array([*self.position, *(self.target - self.position), self.gripper, 0.0, 0.0, 0.0], dtype=np.float32)
+        state = np.array(
+            [*self.position, *(self.target - self.position), self.gripper, 0.0, 0.0, 0.0], dtype=np.float32
+        )
         return {"image": image, "wrist_image": wrist, "state": state}
 
     def _render_scene(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -315,9 +317,7 @@ def episode_seed(seed: int, episode_index: int) -> int:
     return int(np.random.default_rng([int(seed), int(episode_index)]).integers(2**31))
 
 
-def rollout_episode(
-    seed: int, task_index: int, *, image_size: int = 64, max_steps: int = 60
-) -> dict[str, np.ndarray | str | int | None]:
+def rollout_episode(seed: int, task_index: int, *, image_size: int = 64, max_steps: int = 60) -> dict[str, Any]:
     """Roll the scripted expert out for one episode, exactly as :func:`make_toy_dataset` records it.
 
     Frame ``t`` holds the observation before step ``t`` and the action taken from it. Recording stops
@@ -573,28 +573,6 @@ def load_toy_dataset(
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point: build a toy dataset and print where it went.
-
-    Parameters
-    ----------
-    argv : list of str or None, optional
-        Arguments (defaults to ``sys.argv[1:]``).
-
-    Returns
-    -------
-    int
-        Process exit status.
-    """
-    parser = argparse.ArgumentParser(prog="python -m cachekit.toy", description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, help="dataset root to create (must not exist)")
-    for flag, default in (("episodes", 8), ("seed", 0), ("image-size", 64), ("fps", 10), ("max-steps", 60)):
-        parser.add_argument(f"--{flag}", type=int, default=default)
-    args = vars(parser.parse_args(argv))
-    start = time.perf_counter()
-    root = make_toy_dataset(args.pop("out"), **args)
-    print(f"wrote {root} in {time.perf_counter() - start:.1f} s")
-    return 0
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # the one CLI has this (python -m cachekit.toy had other flags)
+    raise SystemExit("python -m cachekit.toy is now `cachekit toy-dataset OUT [--episodes N] [--seed S] "
+                     "[--image-size PX] [--fps F] [--max-steps N]` (the same flags, one CLI)")

@@ -121,23 +121,29 @@ def _verify(reader: CacheReader, location: str, workers: int, storage_options: d
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         results = list(pool.map(task, range(reader.num_shards)))
-    per_array: dict[str, list[np.ndarray]] = {n: [] for n in reader.array_names}
+    per_array: dict[str, list[np.ndarray | None]] = {n: [] for n in reader.array_names}
     for probs, computed in results:
         problems += probs
         for n in per_array:
             per_array[n].append(computed.get(n))
-    digests: dict[str, np.ndarray | None] = {
-        n: None if any(d is None for d in parts) else (np.concatenate(parts) if parts else np.empty(0, np.uint64))
-        for n, parts in per_array.items()}
+    digests: dict[str, np.ndarray | None] = {}
+    for n, parts in per_array.items():
+        have = [d for d in parts if d is not None]
+        digests[n] = None if len(have) < len(parts) else (np.concatenate(have) if have else np.empty(0, np.uint64))
     recomputed = None
     if not problems:
         fps = {}
         for spec in reader.manifest.arrays:
-            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, digests[spec.name])
+            d = digests[spec.name]
+            if d is None:  # (digests are missing only for a shard that reported a problem: not reached)
+                continue
+            fps[spec.name] = array_fingerprint(spec.name, spec.dtype, spec.row_shape, d)
             if fps[spec.name] != reader.manifest.array_fingerprints[spec.name]:
                 problems.append(Problem(spec.name, None, "fingerprint", "array fingerprint differs from the manifest"))
         recomputed = cache_fingerprint(fps)
-    report = VerifyReport(location, reader.fingerprint, recomputed, reader.num_shards, len(reader.array_names), problems)
+    report = VerifyReport(
+        location, reader.fingerprint, recomputed, reader.num_shards, len(reader.array_names), problems
+    )
     return report, digests
 
 
@@ -213,7 +219,9 @@ def diff(a: str, b: str, *, max_rows: int = 4096, workers: int = 2,
     ra, problems_a, digests_a = _side(a, workers, storage_options)
     rb, problems_b, digests_b = _side(b, workers, storage_options)
     if ra is None or rb is None:
-        return DiffReport(a, b, ra.fingerprint if ra else None, rb.fingerprint if rb else None, [], problems_a, problems_b)
+        return DiffReport(
+            a, b, ra.fingerprint if ra else None, rb.fingerprint if rb else None, [], problems_a, problems_b
+        )
     out: list[ArrayDiff] = []
     for name in sorted(set(ra.array_names) | set(rb.array_names)):
         if name not in ra.specs or name not in rb.specs:
@@ -221,7 +229,9 @@ def diff(a: str, b: str, *, max_rows: int = 4096, workers: int = 2,
             continue
         sa, sb = ra.specs[name], rb.specs[name]
         if (sa.dtype, sa.row_shape, ra.rows) != (sb.dtype, sb.row_shape, rb.rows):
-            out.append(ArrayDiff(name, False, f"{ra.rows}x{sa.row_shape} {sa.dtype} vs {rb.rows}x{sb.row_shape} {sb.dtype}"))
+            out.append(
+                ArrayDiff(name, False, f"{ra.rows}x{sa.row_shape} {sa.dtype} vs {rb.rows}x{sb.row_shape} {sb.dtype}")
+            )
             continue
         da, db = digests_a.get(name), digests_b.get(name)
         if da is None or db is None:

@@ -22,7 +22,7 @@ import os
 import threading
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import xxhash
@@ -38,7 +38,7 @@ from .fingerprint import (
     shard_fingerprint,
 )
 from .manifest import manifest_digest, read_manifest, write_manifest
-from .schemas import FORMAT_NAME, FORMAT_VERSION, ArraySpec, Manifest, Provenance, ShardRecord
+from .schemas import FORMAT_NAME, FORMAT_VERSION, ArraySpec, CodecChoice, Manifest, Provenance, ShardRecord
 from .store import (
     CHECKSUM_ARRAY,
     JOURNAL_PREFIX,
@@ -50,6 +50,9 @@ from .store import (
     shard_key,
     storage_error,
 )
+
+if TYPE_CHECKING:
+    from zarr.core.array_spec import ArrayConfigParams
 
 # write_manifest and manifest_digest are cachekit.manifest's, kept importable from here
 __all__ = ["CacheWriter", "manifest_digest", "remove_leftovers", "row_bytes", "write_manifest"]
@@ -119,14 +122,18 @@ def _create_arrays(store: Any, objects: ObjectStore, manifest: Manifest) -> None
 class CacheWriter:
     """Writes the shards of one cache; see the module docstring for the lifecycle."""
 
-    def __init__(self, location: str, manifest: Manifest, *, storage_options: dict[str, Any] | None = None, threads: int = 2):
+    def __init__(
+        self, location: str, manifest: Manifest, *, storage_options: dict[str, Any] | None = None, threads: int = 2
+    ):
         self.location = str(location)
         self.manifest = manifest
         self._store = open_store(self.location, read_only=False, storage_options=storage_options)
         self._objects = ObjectStore(self._store)
         # write_empty_chunks lives on the array object, not in its metadata: say it again on reopening
-        keep = {"write_empty_chunks": True}
-        self._arrays = {a.name: zarr.open_array(self._store, path=a.name, mode="r+", config=keep) for a in manifest.arrays}
+        keep: ArrayConfigParams = {"write_empty_chunks": True}
+        self._arrays = {
+            a.name: zarr.open_array(self._store, path=a.name, mode="r+", config=keep) for a in manifest.arrays
+        }
         self._checksums = zarr.open_array(self._store, path=CHECKSUM_ARRAY, mode="r+", config=keep)
         self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cachekit-write")
         # Bounded in-flight work: a producer faster than storage blocks instead of filling memory.
@@ -146,8 +153,11 @@ class CacheWriter:
         provenance: Provenance,
         storage_options: dict[str, Any] | None = None,
         threads: int = 2,
+        codec_choices: Mapping[str, CodecChoice] | None = None,
     ) -> CacheWriter:
-        """Create an empty cache (status ``building``) at ``location``, which must not exist or be empty."""
+        """Create an empty cache (status ``building``) at ``location``, which must not exist or be empty.
+
+        ``codec_choices`` records how ``auto`` chose array codecs (the arrays already name the codec chosen)."""
         manifest = Manifest(
             format=FORMAT_NAME,
             format_version=FORMAT_VERSION,
@@ -156,9 +166,12 @@ class CacheWriter:
             shard_rows=shard_rows,
             arrays=list(arrays),
             provenance=provenance,
+            codec_choices=dict(codec_choices or {}),
         )
         if "://" not in str(location) and os.path.exists(location) and not os.path.isdir(location):
-            raise CacheExistsError(f"output {location} exists and is a file, not a directory: choose another output path")
+            raise CacheExistsError(
+                f"output {location} exists and is a file, not a directory: choose another output path"
+            )
         store = open_store(str(location), read_only=False, storage_options=storage_options)
         objects = ObjectStore(store)
         if not objects.is_empty():
@@ -176,7 +189,9 @@ class CacheWriter:
         return cls(location, manifest, storage_options=storage_options, threads=threads)
 
     @classmethod
-    def open(cls, location: str, *, storage_options: dict[str, Any] | None = None, threads: int = 2, repair: bool = False) -> CacheWriter:
+    def open(
+        cls, location: str, *, storage_options: dict[str, Any] | None = None, threads: int = 2, repair: bool = False
+    ) -> CacheWriter:
         """Reopen a cache that is still ``building`` (to resume, or as one of several writers).
 
         ``repair=True`` (one process only, before the others open) also creates array metadata a
@@ -274,7 +289,11 @@ class CacheWriter:
         """Logical bytes of the shards not yet committed: an upper bound of the space the rest of
         the build stores (the codecs only shrink; their worst-case growth is a few bytes per chunk)."""
         done = self.committed()
-        rows = sum(stop - start for i, start, stop in iter_shards(self.manifest.rows, self.manifest.shard_rows) if i not in done)
+        rows = sum(
+            stop - start
+            for i, start, stop in iter_shards(self.manifest.rows, self.manifest.shard_rows)
+            if i not in done
+        )
         return rows * row_bytes(self.manifest.arrays)
 
     def _store_shard(self, shard: int, data: dict[str, np.ndarray], source_digest: str) -> ShardRecord:
@@ -334,7 +353,8 @@ class CacheWriter:
                         "disagree with its journal record (rewrite that shard)"
                     )
         fps = {
-            a.name: array_fingerprint(a.name, a.dtype, a.row_shape, digests[:, j]) for j, a in enumerate(self.manifest.arrays)
+            a.name: array_fingerprint(a.name, a.dtype, a.row_shape, digests[:, j])
+            for j, a in enumerate(self.manifest.arrays)
         }
         dataset = self.manifest.provenance.dataset.model_copy(
             update={"source_digest": combine_hex(r.source_digest for r in shards)}

@@ -18,7 +18,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 __all__ = [
     "ArraySpec",
     "BuildConfig",
+    "CodecChoice",
     "CodecSpec",
+    "CodecTrial",
     "DTYPES",
     "DatasetProvenance",
     "FORMAT_NAME",
@@ -32,7 +34,9 @@ __all__ = [
 
 FORMAT_NAME = "cachekit"
 #: The format version this code writes. Readers accept MIN_FORMAT_VERSION..FORMAT_VERSION.
-FORMAT_VERSION = 1
+#: v2 adds the optional manifest field ``codec_choices`` (a v1 reader would refuse it as an unknown
+#: field, so its writer says v2); a v1 cache is a v2 cache without it and reads unchanged.
+FORMAT_VERSION = 2
 MIN_FORMAT_VERSION = 1
 
 DTYPES = (
@@ -54,13 +58,35 @@ class _Strict(BaseModel):
 class CodecSpec(_Strict):
     """How one array's chunks are compressed (inside Zarr's sharding codec)."""
 
-    name: Literal["none", "blosc-lz4", "blosc-zstd", "zstd"] = Field(
-        "none", description="Compressor applied to each chunk after the little-endian bytes codec."
+    name: Literal["none", "blosc-lz4", "blosc-zstd", "zstd", "auto"] = Field(
+        "none", description="Compressor applied to each chunk after the little-endian bytes codec. 'auto' "
+        "exists only in a teacher's declaration or a build's request: the build measures the candidates "
+        "on the first shard and stores the one it chose (see Manifest.codec_choices); never in a manifest."
     )
     level: int = Field(0, ge=0, le=22, description="Compression level (ignored for 'none').")
     shuffle: Literal["none", "byte", "bit"] = Field(
         "none", description="Blosc shuffle filter; 'byte' helps multi-byte dtypes such as bf16."
     )
+
+
+class CodecTrial(_Strict):
+    """One candidate codec as ``auto`` measured it on the sample."""
+
+    codec: CodecSpec
+    ratio: float = Field(gt=0, description="Logical bytes / stored bytes of the sample's chunks.")
+    decode_gb_per_s: float = Field(
+        ge=0, description="Logical GB/s decoding the sample's chunks (one thread, best of 3)."
+    )
+
+
+class CodecChoice(_Strict):
+    """What ``auto`` chose for one array, and the measurements it chose from."""
+
+    chosen: CodecSpec = Field(description="The codec stored (equal to the array's codec).")
+    ratio: float = Field(gt=0, description="Logical / stored bytes of the chosen codec on the sample.")
+    sample_rows: int = Field(gt=0, description="Rows measured: the first rows of the first shard, whole chunks.")
+    rule: str = Field(description="The rule applied, in words.")
+    trials: list[CodecTrial] = Field(default_factory=list, description="Every candidate measured.")
 
 
 class ArraySpec(_Strict):
@@ -177,6 +203,11 @@ class Manifest(_Strict):
     metadata_digests: dict[str, str] = Field(
         default_factory=dict, description="Array path -> xxh3-128 of its zarr.json bytes (complete only)."
     )
+    codec_choices: dict[str, CodecChoice] = Field(
+        default_factory=dict,
+        description="Array -> how the build chose its codec, for arrays requested as 'auto' "
+        "(format v2; absent, i.e. empty, when no array was).",
+    )
     manifest_digest: str = Field("", description="xxh3-128 of this manifest's canonical JSON without this field.")
 
     @property
@@ -198,6 +229,13 @@ class Manifest(_Strict):
         if len(set(names)) != len(names):
             problems.append(f"duplicate array names in {names}")
         for a in self.arrays:
+            if a.codec.name == "auto":
+                problems.append(f"{a.name}: codec 'auto' is a build request, a manifest names the codec chosen")
+            choice = self.codec_choices.get(a.name)
+            if choice is not None and choice.chosen != a.codec:
+                problems.append(
+                    f"{a.name}: codec_choices says {choice.chosen.name}, the array is stored with {a.codec.name}"
+                )
             if self.shard_rows % a.chunk_rows:
                 problems.append(f"shard_rows {self.shard_rows} is not a multiple of {a.name}.chunk_rows {a.chunk_rows}")
         if self.status == "complete":
@@ -206,13 +244,24 @@ class Manifest(_Strict):
             for i, rec in enumerate(self.shards):
                 want = (i, i * self.shard_rows, min((i + 1) * self.shard_rows, self.rows))
                 if (rec.index, rec.start, rec.stop) != want:
-                    problems.append(f"shard record {i} covers {rec.index}:[{rec.start},{rec.stop}), expected {want[0]}:[{want[1]},{want[2]})")
+                    problems.append(
+                        f"shard record {i} covers {rec.index}:[{rec.start},{rec.stop}), expected "
+                        f"{want[0]}:[{want[1]},{want[2]})"
+                    )
                 if set(rec.fingerprints) != set(names):
-                    problems.append(f"shard {i} fingerprints name {sorted(rec.fingerprints)}, arrays are {sorted(names)}")
+                    problems.append(
+                        f"shard {i} fingerprints name {sorted(rec.fingerprints)}, arrays are {sorted(names)}"
+                    )
             if set(self.array_fingerprints) != set(names):
                 problems.append("array_fingerprints do not name every array")
             if self.fingerprint is None:
                 problems.append("complete cache has no fingerprint")
+        if set(self.codec_choices) - set(names):
+            problems.append(
+                f"codec_choices name arrays not in the cache: {sorted(set(self.codec_choices) - set(names))}"
+            )
+        if self.codec_choices and self.format_version < 2:
+            problems.append(f"codec_choices needs format_version >= 2, the manifest says {self.format_version}")
         if problems:
             raise ValueError("; ".join(problems))
         return self

@@ -36,7 +36,15 @@ from .config import ServerConfig, read_token
 from .metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from .metrics import Metrics, workers_directory
 from .middleware import ApiError, AuthMiddleware, MetricsMiddleware, ReadOnlyMiddleware, error_response
-from .objects import DIGEST_ALGORITHM, DIGEST_HEADER, DigestCache, ObjectResponse, content_type_for, new_boundary, object_etag
+from .objects import (
+    DIGEST_ALGORITHM,
+    DIGEST_HEADER,
+    DigestCache,
+    ObjectResponse,
+    content_type_for,
+    new_boundary,
+    object_etag,
+)
 from .paths import ObjectNotFound, OpenObject, key_segments, open_beneath, split_target
 from .protocol import ConnectionLimits, protocol_factory, raise_descriptor_limit
 from .ranges import (
@@ -193,7 +201,9 @@ async def get_object(request: Request, name: CacheName, key: ObjectKey) -> Respo
         raise
 
 
-async def _object_response(request: Request, config: ServerConfig, cache: ServedCache, key: str, obj: OpenObject) -> Response:
+async def _object_response(
+    request: Request, config: ServerConfig, cache: ServedCache, key: str, obj: OpenObject
+) -> Response:
     state = request.app.state
     manifest = cast(Manifest, cache.manifest)  # served caches are complete: manifest and fingerprint exist
     etag = object_etag(str(manifest.fingerprint), manifest.manifest_digest, key, obj.size)
@@ -204,7 +214,7 @@ async def _object_response(request: Request, config: ServerConfig, cache: Served
         "etag": etag,
         "cache-control": "no-cache",  # revalidate (cheaply, with the ETag): a name may be rebuilt
         "content-type": content_type_for(key),
-        "x-cachekit-fingerprint": manifest.fingerprint,
+        "x-cachekit-fingerprint": str(manifest.fingerprint),  # (served caches always have one, see above)
     }
     head_only = request.method == "HEAD"
     spec = parse_range(request.headers.get("range"))
@@ -223,33 +233,70 @@ async def _object_response(request: Request, config: ServerConfig, cache: Served
             log.error("hashing %s/%s failed: %s", cache.name, key, e)
             raise ApiError(500, "io_error", f"object {key!r} of cache {cache.name!r} could not be read") from None
         headers[DIGEST_HEADER] = f"{DIGEST_ALGORITHM}={digest}"
-        return ObjectResponse(obj, status_code=200, headers=headers, parts=[(b"", ByteRange(0, obj.size))], tail=b"",
-                              content_length=obj.size, head_only=head_only, chunk_bytes=config.chunk_bytes, executor=state.io)
+        return ObjectResponse(
+            obj,
+            status_code=200,
+            headers=headers,
+            parts=[(b"", ByteRange(0, obj.size))],
+            tail=b"",
+            content_length=obj.size,
+            head_only=head_only,
+            chunk_bytes=config.chunk_bytes,
+            executor=state.io,
+        )
     try:
         ranges = satisfiable_ranges(spec, obj.size)
     except Unsatisfiable:
         obj.close()
-        raise ApiError(416, "range_not_satisfiable", f"no requested range overlaps the object's {obj.size} bytes",
-                       headers={"content-range": f"bytes */{obj.size}", "accept-ranges": "bytes", "etag": etag}) from None
+        raise ApiError(
+            416,
+            "range_not_satisfiable",
+            f"no requested range overlaps the object's {obj.size} bytes",
+            headers={"content-range": f"bytes */{obj.size}", "accept-ranges": "bytes", "etag": etag},
+        ) from None
     digest = digests.known(ident)
     if digest:
         headers[DIGEST_HEADER] = f"{DIGEST_ALGORITHM}={digest}"
     if len(ranges) == 1:
         r = ranges[0]
         headers["content-range"] = r.content_range(obj.size)
-        return ObjectResponse(obj, status_code=206, headers=headers, parts=[(b"", r)], tail=b"", content_length=r.length,
-                              head_only=head_only, chunk_bytes=config.chunk_bytes, executor=state.io)
+        return ObjectResponse(
+            obj,
+            status_code=206,
+            headers=headers,
+            parts=[(b"", r)],
+            tail=b"",
+            content_length=r.length,
+            head_only=head_only,
+            chunk_bytes=config.chunk_bytes,
+            executor=state.io,
+        )
     boundary = new_boundary()
     part_heads, tail, total = multipart_layout(ranges, obj.size, boundary, headers["content-type"])
     headers["content-type"] = f"multipart/byteranges; boundary={boundary}"
-    return ObjectResponse(obj, status_code=206, headers=headers, parts=list(zip(part_heads, ranges, strict=True)), tail=tail,
-                          content_length=total, head_only=head_only, chunk_bytes=config.chunk_bytes, executor=state.io)
+    return ObjectResponse(
+        obj,
+        status_code=206,
+        headers=headers,
+        parts=list(zip(part_heads, ranges, strict=True)),
+        tail=tail,
+        content_length=total,
+        head_only=head_only,
+        chunk_bytes=config.chunk_bytes,
+        executor=state.io,
+    )
 
 
 # -- errors: one JSON shape for every 4xx/5xx ---------------------------------------------------------
 
-_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 416: "range_not_satisfiable",
-          422: "validation_error"}
+_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    416: "range_not_satisfiable",
+    422: "validation_error",
+}
 
 
 async def _api_error(request: Request, exc: Exception) -> Response:
@@ -286,7 +333,13 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.metrics.forget_dead_processes()
     caches = await loop.run_in_executor(app.state.io, app.state.catalog.scan)
     served = sorted(n for n, c in caches.items() if c.served)
-    log.info("serving %d of %d cache(s) under %s: %s", len(served), len(caches), app.state.catalog.root, ", ".join(served) or "-")
+    log.info(
+        "serving %d of %d cache(s) under %s: %s",
+        len(served),
+        len(caches),
+        app.state.catalog.root,
+        ", ".join(served) or "-",
+    )
     try:
         yield
     finally:
@@ -295,8 +348,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 
 def create_app(config: ServerConfig) -> FastAPI:
-    """A new app serving the caches under ``config.root`` (validates ``config`` first)."""
-    config.validate()
+    """A new app serving the caches under ``config.root`` (``config`` was validated when it was made)."""
     token = read_token(config.token_file) if config.token_file is not None else None
     app = FastAPI(
         title="cachekit",
@@ -320,7 +372,7 @@ def create_app(config: ServerConfig) -> FastAPI:
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(Exception, _internal_error)
 
-    errors = {401: _ERRORS, 404: _ERRORS, 405: _ERRORS}
+    errors: dict[int | str, dict[str, Any]] = {401: _ERRORS, 404: _ERRORS, 405: _ERRORS}
     object_responses: dict[int | str, dict[str, Any]] = {
         200: {"description": "The whole object", "content": {"application/octet-stream": {}, "application/json": {}}},
         206: {"description": "The requested range(s); several ranges come as multipart/byteranges",
@@ -337,12 +389,34 @@ def create_app(config: ServerConfig) -> FastAPI:
            responses={200: {"content": {METRICS_CONTENT_TYPE: {}}}, **errors})
     _route(app, PREFIX, list_caches, response_model=CacheList, tags=["caches"], summary="List caches", responses=errors)
     # Registered before the manifest and cache routes: its template is the most specific.
-    _route(app, PREFIX + "/{name:path}/objects/{key:path}", get_object, head_in_schema=True, tags=["caches"],
-           summary="A stored object (the Zarr store root is .../objects/)", response_class=Response, responses=object_responses)
-    _route(app, PREFIX + "/{name:path}/manifest", get_manifest, response_model=Manifest, tags=["caches"],
-           summary="A cache's manifest", responses={304: {"description": "If-None-Match matched"}, 409: object_responses[409], **errors})
-    _route(app, PREFIX + "/{name:path}", get_cache, response_model=CacheEntry, tags=["caches"], summary="One cache's entry",
-           responses=errors)
+    _route(
+        app,
+        PREFIX + "/{name:path}/objects/{key:path}",
+        get_object,
+        head_in_schema=True,
+        tags=["caches"],
+        summary="A stored object (the Zarr store root is .../objects/)",
+        response_class=Response,
+        responses=object_responses,
+    )
+    _route(
+        app,
+        PREFIX + "/{name:path}/manifest",
+        get_manifest,
+        response_model=Manifest,
+        tags=["caches"],
+        summary="A cache's manifest",
+        responses={304: {"description": "If-None-Match matched"}, 409: object_responses[409], **errors},
+    )
+    _route(
+        app,
+        PREFIX + "/{name:path}",
+        get_cache,
+        response_model=CacheEntry,
+        tags=["caches"],
+        summary="One cache's entry",
+        responses=errors,
+    )
 
     app.openapi = lambda: _openapi(app, token is not None)  # type: ignore[method-assign]
 
@@ -372,7 +446,9 @@ def _route(app: FastAPI, path: str, endpoint: Any, *, head_in_schema: bool = Fal
     """A GET route and its HEAD twin (FastAPI answers HEAD on a GET-only route with 405)."""
     name = endpoint.__name__
     app.add_api_route(path, endpoint, methods=["GET"], operation_id=name, **kwargs)
-    app.add_api_route(path, endpoint, methods=["HEAD"], operation_id=f"{name}_head", include_in_schema=head_in_schema, **kwargs)
+    app.add_api_route(
+        path, endpoint, methods=["HEAD"], operation_id=f"{name}_head", include_in_schema=head_in_schema, **kwargs
+    )
 
 
 def app_from_env() -> FastAPI:
@@ -390,7 +466,8 @@ def app_from_env() -> FastAPI:
 
 def _log_config(level: str) -> dict[str, Any]:
     """uvicorn's logging configuration, plus the server's own logger on uvicorn's handler; repeated
-    messages of uvicorn's and asyncio's loggers are rate-limited (:class:`~cachekit.server.protocol.RateLimitFilter`)."""
+    messages of uvicorn's and asyncio's loggers are rate-limited
+    (:class:`~cachekit.server.protocol.RateLimitFilter`)."""
     import copy
 
     from uvicorn.config import LOGGING_CONFIG
@@ -428,7 +505,6 @@ def serve(config: ServerConfig) -> None:
     """
     import uvicorn
 
-    config.validate()
     raise_descriptor_limit()  # before the options: the connection limit is capped below it
     common = uvicorn_options(config)
     if config.workers == 1:

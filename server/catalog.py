@@ -12,8 +12,8 @@ Each cache found is checked once per change of its ``zarr.json`` (inode, size, m
 * the manifest is parsed and its self-digest checked (:func:`cachekit.manifest.parse_manifest`);
 * :class:`~cachekit.reader.CacheReader` refuses it unless it is complete;
 * every metadata document (``zarr.json`` of arrays and groups) must match the manifest's
-  ``metadata_digests`` (these are the bytes a Zarr client reads to decode what it fetches), and the stored row digests of every shard must
-  match the manifest's shard fingerprints (``CacheReader.row_digests``).
+  ``metadata_digests`` (these are the bytes a Zarr client reads to decode what it fetches), and the stored row digests
+  of every shard must match the manifest's shard fingerprints (``CacheReader.row_digests``).
 
 Shard objects themselves are not re-read at scan time (that is ``cachekit verify``); a client that
 reads through cachekit's reader checks every row against its digest anyway.
@@ -120,7 +120,10 @@ def discover(root: str) -> dict[str, str]:
         if all(valid_name_segment(s) for s in name.split("/")):
             out[name] = path
         else:
-            log.warning("not serving %r: a cache name may use only A-Z a-z 0-9 - . _ ~ and no segment 'objects' or 'manifest'", name)
+            log.warning(
+                "not serving %r: a cache name may use only A-Z a-z 0-9 - . _ ~ and no segment 'objects' or 'manifest'",
+                name,
+            )
     return out
 
 
@@ -149,7 +152,10 @@ def inspect_cache(name: str, path: str) -> ServedCache | None:
     except (ManifestError, ChecksumError, OSError, ValueError) as e:
         return ServedCache(name, path, "invalid", clean(e), manifest, stamp)
     try:
-        for key, want in manifest.metadata_digests.items():  # also checked by row_digests, but a cache may have no shard
+        for (
+            key,
+            want,
+        ) in manifest.metadata_digests.items():  # also checked by row_digests, but a cache may have no shard
             raw = reader.objects.get(key)
             got = xxhash.xxh3_128_hexdigest(raw) if raw is not None else None
             if got != want:

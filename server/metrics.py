@@ -38,17 +38,24 @@ scrape shows the same series with one worker or many.
 from __future__ import annotations
 
 import contextlib
-import glob
 import logging
 import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 
-from prometheus_client import CONTENT_TYPE_PLAIN_0_0_4, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from prometheus_client import multiprocess, values
+from prometheus_client import (
+    CONTENT_TYPE_PLAIN_0_0_4,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
 from prometheus_client.metrics import MetricWrapperBase
 from prometheus_client.metrics_core import GaugeMetricFamily, Metric
 
+from ..compat import live_gauge_pids, prometheus_multiprocess
 from ..errors import ConfigError
 
 __all__ = ["CONTENT_TYPE", "DEFAULT_BUCKETS", "MULTIPROC_ENV", "Metrics", "multiprocess_dir", "workers_directory"]
@@ -64,11 +71,12 @@ DEFAULT_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
 def multiprocess_dir() -> str | None:
     """The directory this process counts in under multiprocess mode; None when values live in-process.
 
-    The mode is prometheus_client's choice at its first import (``values.ValueClass``): a variable set
-    later changes nothing, and is logged: this process's counts would be missing from the sums.
+    The mode is prometheus_client's choice at its first import
+    (:func:`~cachekit.compat.prometheus_multiprocess`): a variable set later changes nothing, and is
+    logged: this process's counts would be missing from the sums.
     """
     path = os.environ.get(MULTIPROC_ENV) or os.environ.get(MULTIPROC_ENV.lower())  # (the old spelling works too)
-    if not values.ValueClass._multiprocess:
+    if not prometheus_multiprocess():
         if path is not None:
             log.warning("%s is set, but prometheus_client was imported before it was: this process counts for itself",
                         MULTIPROC_ENV)
@@ -144,10 +152,14 @@ class Metrics:
     def __init__(self, caches_by_status: Callable[[], Mapping[str, int]], buckets: Iterable[float] = DEFAULT_BUCKETS):
         self.directory = multiprocess_dir()
         # registry=None: nothing goes into prometheus_client's global registry.
-        self.requests = Counter("cachekit_http_requests", "HTTP responses sent.", ("endpoint", "method", "status"), registry=None)
+        self.requests = Counter(
+            "cachekit_http_requests", "HTTP responses sent.", ("endpoint", "method", "status"), registry=None
+        )
         self.body_bytes = Counter("cachekit_http_response_body_bytes", "HTTP response body bytes sent.", ("endpoint",),
                                   registry=None)
-        self.errors = Counter("cachekit_http_errors", "HTTP responses with status >= 400.", ("endpoint", "status"), registry=None)
+        self.errors = Counter(
+            "cachekit_http_errors", "HTTP responses with status >= 400.", ("endpoint", "status"), registry=None
+        )
         self.duration = Histogram("cachekit_http_request_duration_seconds",
                                   "Time from request to the last body byte handed to the server.", ("endpoint",),
                                   buckets=tuple(sorted(buckets)), registry=None)
@@ -155,7 +167,9 @@ class Metrics:
                                  multiprocess_mode="livesum", registry=None)
         self.registry = CollectorRegistry()
         if self.directory is None:
-            self.registry.register(_InProcess((self.requests, self.body_bytes, self.errors, self.in_progress, self.duration)))
+            self.registry.register(
+                _InProcess((self.requests, self.body_bytes, self.errors, self.in_progress, self.duration))
+            )
         else:
             multiprocess.MultiProcessCollector(self.registry, path=self.directory)
         self.registry.register(_Caches(caches_by_status))
@@ -182,10 +196,9 @@ class Metrics:
         killed worker that uvicorn replaced; a no-op in single-process mode."""
         if self.directory is None:
             return
-        for path in glob.glob(os.path.join(glob.escape(self.directory), "gauge_live*_*.db")):
-            pid = os.path.basename(path).removesuffix(".db").rsplit("_", 1)[-1]
-            if pid.isdigit() and not _alive(int(pid)):
-                multiprocess.mark_process_dead(int(pid), self.directory)
+        for pid in sorted(live_gauge_pids(self.directory)):
+            if not _alive(pid):
+                multiprocess.mark_process_dead(pid, self.directory)
 
     def retire(self) -> None:
         """This process stops serving: its share of the live gauges leaves the sums (multiprocess mode)."""

@@ -40,7 +40,7 @@ class ApiError(Exception):
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
     """The JSON error response every 4xx/5xx uses."""
-    body = ErrorBody(error=ErrorDetail(code=code, message=message, status=status))  # type: ignore[arg-type]
+    body = ErrorBody(error=ErrorDetail(code=code, message=message, status=status))
     return JSONResponse(body.model_dump(mode="json"), status_code=status, headers=headers)
 
 
@@ -52,8 +52,12 @@ class ReadOnlyMiddleware:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and scope["method"] not in ALLOWED_METHODS:
-            response = error_response(405, "method_not_allowed", f"{scope['method']} is not allowed: the server is read-only",
-                                      {"allow": ", ".join(ALLOWED_METHODS)})
+            response = error_response(
+                405,
+                "method_not_allowed",
+                f"{scope['method']} is not allowed: the server is read-only",
+                {"allow": ", ".join(ALLOWED_METHODS)},
+            )
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)

@@ -2,7 +2,7 @@
 
 Why a custom response instead of Starlette's ``FileResponse``: ``FileResponse`` reads 64 KiB at a
 time through anyio's thread pool, one thread hop and one event-loop round trip per 64 KiB, which
-caps it at a few hundred MB/s. :class:`ObjectResponse` maps ``chunk_bytes`` (8 MiB by default) of
+caps its throughput (docs/server.md, "Performance"). :class:`ObjectResponse` maps ``chunk_bytes`` (8 MiB by default) of
 the file at a time on the server's I/O threads (``mmap`` with ``MAP_POPULATE``: the page tables are
 filled there, not in the event loop) and hands uvicorn a ``memoryview`` of the mapping. Under
 uvicorn's httptools protocol the view goes to asyncio's transport untouched and the kernel copies
@@ -23,7 +23,7 @@ Integrity digest
     ``X-Cachekit-Digest: xxh3-128=<hex>`` of the object's stored bytes (the whole object, also on
     206). It costs one full read of the object, so it is computed once per object identity
     (inode, size, mtime) and remembered in a bounded LRU: on every 200, HEAD and 304 (computed on
-    first use; xxh3 runs at ~15 GB/s, so a 200 MB shard costs ~30 ms once), and on a 206 only when
+    first use: one pass of xxh3 over the object), and on a 206 only when
     already known, so a Zarr client reading 7 MB of a 200 MB shard never pays for the rest.
     Trailers (digest computed while streaming) were rejected: they need chunked encoding (no
     Content-Length), and curl, fsspec and TensorStore ignore them.
@@ -155,7 +155,9 @@ def map_block(fd: int, n: int, offset: int) -> memoryview:
     try:
         mm = mmap.mmap(fd, n + offset - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
     except ValueError:  # mmap checks the length against the file's size now
-        raise OSError(f"short object: {n} bytes at offset {offset} are not there (object changed while served)") from None
+        raise OSError(
+            f"short object: {n} bytes at offset {offset} are not there (object changed while served)"
+        ) from None
     return memoryview(mm)[offset - base:]
 
 
@@ -193,7 +195,9 @@ class ObjectResponse(Response):
         raw["content-length"] = str(content_length)
         self.raw_headers = [(k.encode("latin-1"), v.encode("latin-1")) for k, v in raw.items()]
 
-    async def __call__(self, scope: Any, receive: Callable[[], Awaitable[Any]], send: Callable[[Any], Awaitable[None]]) -> None:
+    async def __call__(
+        self, scope: Any, receive: Callable[[], Awaitable[Any]], send: Callable[[Any], Awaitable[None]]
+    ) -> None:
         watcher: asyncio.Task[None] | None = None
         try:
             await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})

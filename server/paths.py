@@ -30,7 +30,15 @@ from urllib.parse import unquote
 
 from ..store import JOURNAL_PREFIX, is_temporary
 
-__all__ = ["MAX_KEY_LENGTH", "ObjectNotFound", "OpenObject", "key_segments", "open_beneath", "split_target", "valid_name_segment"]
+__all__ = [
+    "MAX_KEY_LENGTH",
+    "ObjectNotFound",
+    "OpenObject",
+    "key_segments",
+    "open_beneath",
+    "split_target",
+    "valid_name_segment",
+]
 
 MAX_KEY_LENGTH = 1024
 MAX_SEGMENTS = 32

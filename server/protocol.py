@@ -132,8 +132,14 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         if self.transport.is_closing():
             return
         if self._head_bytes:  # part of a request came: say why it is cut off
-            self.transport.write(_error_bytes(408, "Request Timeout", "bad_request",
-                                              f"the request head was not complete within {self.limits.header_timeout:g} s"))
+            self.transport.write(
+                _error_bytes(
+                    408,
+                    "Request Timeout",
+                    "bad_request",
+                    f"the request head was not complete within {self.limits.header_timeout:g} s",
+                )
+            )
         self.transport.close()
 
     def _make_room(self) -> None:
@@ -152,7 +158,7 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
 
     # -- protocol and parser callbacks -------------------------------------------------------------
 
-    def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+    def connection_made(self, transport: Any) -> None:
         super().connection_made(transport)
         self._arm_head_timer()
         self._make_room()
@@ -245,6 +251,8 @@ class RateLimitFilter(logging.Filter):
             record.msg = f"{record.getMessage()}: {type(exc).__name__}: {exc}"
             record.args, record.exc_info, record.exc_text = None, None, None
         if dropped:
-            record.msg = f"{record.getMessage()} ({dropped} similar message(s) in the last {now - last:.0f} s not logged)"
+            record.msg = (
+                f"{record.getMessage()} ({dropped} similar message(s) in the last {now - last:.0f} s not logged)"
+            )
             record.args = None
         return True

@@ -165,12 +165,17 @@ def if_range_allows(header: str | None, etag: str) -> bool:
     return not value.startswith("W/") and not etag.startswith("W/") and value == etag
 
 
-def multipart_layout(ranges: list[ByteRange], size: int, boundary: str, content_type: str) -> tuple[list[bytes], bytes, int]:
+def multipart_layout(
+    ranges: list[ByteRange], size: int, boundary: str, content_type: str
+) -> tuple[list[bytes], bytes, int]:
     """Part headers (one per range), the closing delimiter and the body's total length."""
     heads = []
     for i, r in enumerate(ranges):
         lead = "" if i == 0 else "\r\n"  # the CRLF before a delimiter belongs to the delimiter (RFC 2046 §5.1.1)
-        heads.append(f"{lead}--{boundary}\r\nContent-Type: {content_type}\r\nContent-Range: {r.content_range(size)}\r\n\r\n".encode())
+        heads.append(
+            f"{lead}--{boundary}\r\nContent-Type: {content_type}\r\nContent-Range: "
+            f"{r.content_range(size)}\r\n\r\n".encode()
+        )
     tail = f"\r\n--{boundary}--\r\n".encode()
     total = sum(len(h) for h in heads) + sum(r.length for r in ranges) + len(tail)
     return heads, tail, total

@@ -109,7 +109,9 @@ def make_specs(
     for name, arr in data.items():
         c = chunk_rows if isinstance(chunk_rows, int) else chunk_rows[name]
         codec = (codecs or {}).get(name, CodecSpec())
-        specs.append(ArraySpec(name=name, dtype=dtype_name(arr.dtype), row_shape=tuple(arr.shape[1:]), chunk_rows=c, codec=codec))
+        specs.append(
+            ArraySpec(name=name, dtype=dtype_name(arr.dtype), row_shape=tuple(arr.shape[1:]), chunk_rows=c, codec=codec)
+        )
     return specs
 
 

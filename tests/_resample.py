@@ -75,7 +75,9 @@ def _pass(img: np.ndarray, starts: list[int], rows: list[np.ndarray]) -> np.ndar
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def resize(img: np.ndarray, size: tuple[int, int], name: str, box: tuple[float, float, float, float] | None = None) -> np.ndarray:
+def resize(
+    img: np.ndarray, size: tuple[int, int], name: str, box: tuple[float, float, float, float] | None = None
+) -> np.ndarray:
     """``Image.fromarray(img).resize(size, FILTER, box=box)`` for uint8 (H, W, 3), in numpy."""
     w, h = size
     # Pillow's C code holds the box in single precision

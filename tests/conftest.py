@@ -47,8 +47,14 @@ def run_cli(*args: str, check: int | None = 0, timeout: float = 300, env: dict[s
     """
     if subprocess_ or env:
         full_env = {**os.environ, "HF_HUB_OFFLINE": "1", **(env or {})}
-        proc = subprocess.run([sys.executable, "-m", "cachekit", *args], capture_output=True, text=True, timeout=timeout,
-                              env=full_env, cwd=REPO)
+        proc = subprocess.run(
+            [sys.executable, "-m", "cachekit", *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=full_env,
+            cwd=REPO,
+        )
     else:
         import contextlib
         import io
@@ -63,7 +69,10 @@ def run_cli(*args: str, check: int | None = 0, timeout: float = 300, env: dict[s
                 code = int(e.code or 0)
         proc = subprocess.CompletedProcess(["cachekit", *args], code, out.getvalue(), err.getvalue())
     if check is not None and proc.returncode != check:
-        raise AssertionError(f"cachekit {' '.join(args)} exited {proc.returncode}, expected {check}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
+        raise AssertionError(
+            f"cachekit {' '.join(args)} exited {proc.returncode}, expected "
+            f"{check}\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+        )
     return proc
 
 
@@ -75,10 +84,19 @@ def toy_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_toy_dataset(tmp_path_factory.mktemp("toy") / "toy", episodes=4, seed=0)
 
 
-def write_lerobot_dataset(root: Path, *, image_keys: tuple[str, str] = ("observation.images.image", "observation.images.wrist_image"),
-                          state_key: str = "observation.state", action_key: str = "action", action_dim: int = 7,
-                          episodes: int = 2, seed: int = 3, task: str | None = None) -> Path:
-    """A LeRobot v3 dataset from toy rollouts with chosen key names, written by lerobot's writer (images as PNG frames)."""
+def write_lerobot_dataset(
+    root: Path,
+    *,
+    image_keys: tuple[str, str] = ("observation.images.image", "observation.images.wrist_image"),
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    action_dim: int = 7,
+    episodes: int = 2,
+    seed: int = 3,
+    task: str | None = None,
+) -> Path:
+    """A LeRobot v3 dataset from toy rollouts with chosen key names, written by lerobot's writer (images as PNG
+    frames)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from cachekit.toy import TASKS, episode_seed, rollout_episode
@@ -91,9 +109,17 @@ def write_lerobot_dataset(root: Path, *, image_keys: tuple[str, str] = ("observa
     for k in range(episodes):
         ep = rollout_episode(episode_seed(seed, k), k % len(TASKS), max_steps=12)
         for t in range(len(ep["action"])):
-            ds.add_frame({image_keys[0]: ep["image"][t], image_keys[1]: ep["wrist_image"][t], state_key: ep["state"][t],
-                          action_key: ep["action"][t][:action_dim].copy() if action_dim <= 7 else np.resize(ep["action"][t], action_dim),
-                          "task": task or ep["task"]})
+            ds.add_frame(
+                {
+                    image_keys[0]: ep["image"][t],
+                    image_keys[1]: ep["wrist_image"][t],
+                    state_key: ep["state"][t],
+                    action_key: ep["action"][t][:action_dim].copy()
+                    if action_dim <= 7
+                    else np.resize(ep["action"][t], action_dim),
+                    "task": task or ep["task"],
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return root

@@ -36,11 +36,16 @@ def test_debug_before_or_after_the_subcommand_shows_the_exception(where: str, tm
     with pytest.raises(CacheNotFoundError):
         main(argv)
     res = run_cli("info", missing, check=EXIT_USAGE)  # without it: one line, no traceback
-    assert res.stderr.count("\n") == 1 and res.stderr.startswith("cachekit info: error: ") and "Traceback" not in res.stderr
+    assert (
+        res.stderr.count("\n") == 1
+        and res.stderr.startswith("cachekit info: error: ")
+        and "Traceback" not in res.stderr
+    )
 
 
 def test_debug_after_the_subcommand_in_a_fresh_interpreter(tmp_path: Path) -> None:
-    res = run_cli("info", str(tmp_path / "missing.zarr"), "--debug", check=1, subprocess_=True)  # an uncaught exception: 1
+    # an uncaught exception: 1
+    res = run_cli("info", str(tmp_path / "missing.zarr"), "--debug", check=1, subprocess_=True)
     assert "Traceback (most recent call last)" in res.stderr and "CacheNotFoundError" in res.stderr
 
 
@@ -50,8 +55,12 @@ def test_debug_after_the_subcommand_in_a_fresh_interpreter(tmp_path: Path) -> No
 def test_recompute_flags_without_recompute_are_an_error(flags: list[str], tmp_path: Path) -> None:
     res = run_cli("verify", str(tmp_path / "c.zarr"), *flags, check=EXIT_USAGE)
     named = [f for f in flags if f.startswith("--")]
-    assert res.stderr == f"cachekit verify: error: {', '.join(named)} only apply with --recompute (rerunning the teacher); " \
-                         "without it verify checks stored digests and needs no teacher\n"
+    assert (
+        res.stderr
+        == f"cachekit verify: error: {', '.join(named)} {'applies' if len(named) == 1 else 'apply'} only with "
+        "--recompute (rerunning the teacher); "
+        "without it verify checks stored digests and needs no teacher\n"
+    )
 
 
 @pytest.mark.parametrize("argv", [["verify", "C", "--recompute", "2", "--teacher", "t"],
@@ -91,9 +100,13 @@ def test_every_command_with_a_result_has_json() -> None:
 
 
 def test_json_of_toy_dataset_init_teacher(tmp_path: Path) -> None:
-    out = json.loads(run_cli("toy-dataset", str(tmp_path / "toy"), "--episodes", "1", "--seed", "3", "--image-size", "32",
-                             "--json").stdout)
-    assert out == {"root": str(tmp_path / "toy"), "episodes": 1, "seed": 3, "image_size": 32}
+    out = json.loads(
+        run_cli(
+            "toy-dataset", str(tmp_path / "toy"), "--episodes", "1", "--seed", "3", "--image-size", "32", "--json"
+        ).stdout
+    )
+    want = {"root": str(tmp_path / "toy"), "episodes": 1, "seed": 3, "image_size": 32, "fps": 10, "max_steps": 60}
+    assert out == want
     assert (tmp_path / "toy" / "meta" / "info.json").is_file()
     res = json.loads(run_cli("init-teacher", "tiny-oft", str(tmp_path / "t"), "--json").stdout)
     from cachekit.teachers import load_teacher

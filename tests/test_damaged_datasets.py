@@ -22,7 +22,9 @@ FAST = ["--teacher", "synthetic-cogact", "--quiet", "--shard-rows", "16", "--bat
 
 def build(dataset: Path, out: Path, *extra: str, workers: int = 0, check: int | None = 2) -> str:
     """The one line a failing build prints (asserting it is one line)."""
-    res = run_cli("build", "--dataset", str(dataset), "--out", str(out), *FAST, "--num-workers", str(workers), *extra, check=check)
+    res = run_cli(
+        "build", "--dataset", str(dataset), "--out", str(out), *FAST, "--num-workers", str(workers), *extra, check=check
+    )
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr
     return lines[0]
@@ -41,9 +43,12 @@ def test_truncated_video_names_episode_frame_and_file(toy_root: Path, tmp_path: 
     os.truncate(video, video.stat().st_size // 2)
     out = tmp_path / "c.zarr"
     line = build(ds, out, workers=1)  # the error crosses a DataLoader worker, as in a default build
-    m = re.fullmatch(rf"cachekit build: error: dataset {ds}: cannot read episode (\d+), frame (\d+) from "
-                     r"videos/observation\.images\.image/chunk-000/file-000\.mp4: (\w+): .+ \(the shards committed so far "
-                     rf"stay in {out}: rerun with --resume once the dataset is fixed\)", line)
+    m = re.fullmatch(
+        rf"cachekit build: error: dataset {ds}: cannot read episode (\d+), frame (\d+) from "
+        r"videos/observation\.images\.image/chunk-000/file-000\.mp4: (\w+): .+ \(the shards committed so far "
+        rf"stay in {out}: rerun with --resume once the dataset is fixed\)",
+        line,
+    )
     assert m, line
     assert m.group(3) == "InvalidDataError"  # PyAV's, from the truncated stream: the wrist video is intact
     assert "Traceback" not in line
@@ -57,8 +62,10 @@ def test_flipped_byte_in_a_data_parquet_names_the_file(toy_root: Path, tmp_path:
     data.write_bytes(bytes(raw))
     out = tmp_path / "c.zarr"
     line = build(ds, out)
-    assert line.startswith(f"cachekit build: error: dataset {ds}: data/chunk-000/file-000.parquet (episodes 0-3, all frames) "
-                           "is unreadable ("), line
+    assert line.startswith(
+        f"cachekit build: error: dataset {ds}: data/chunk-000/file-000.parquet (episodes 0-3, all frames) "
+        "is unreadable ("
+    ), line
     assert not out.exists(), "the dataset is checked before the output is created"
 
 

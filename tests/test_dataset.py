@@ -42,7 +42,9 @@ def make_data(rows: int, seed: int = 0, big: int = 0) -> dict[str, np.ndarray]:
     return data
 
 
-def build(path: Path, rows: int, *, seed: int = 0, big: int = 0, shard_rows: int = SHARD) -> tuple[str, dict[str, np.ndarray]]:
+def build(
+    path: Path, rows: int, *, seed: int = 0, big: int = 0, shard_rows: int = SHARD
+) -> tuple[str, dict[str, np.ndarray]]:
     data = make_data(rows, seed, big)
     chunks = {k: (shard_rows if k.startswith("index/") else 4) for k in data}
     write_cache(path, data, shard_rows=shard_rows, chunk_rows=chunks)
@@ -68,7 +70,9 @@ def rows_of(batch: dict[str, torch.Tensor]) -> np.ndarray:
     return batch["index/row"].numpy() - 1
 
 
-def check_batch(batch: dict[str, torch.Tensor], data: dict[str, np.ndarray], names: list[str] | None = None) -> np.ndarray:
+def check_batch(
+    batch: dict[str, torch.Tensor], data: dict[str, np.ndarray], names: list[str] | None = None
+) -> np.ndarray:
     rows = rows_of(batch)
     for name in names or list(data):
         assert np.array_equal(as_bits(batch[name]), source_bits(data, name, rows)), name
@@ -192,7 +196,9 @@ def test_every_row_once_per_epoch(cache, rows, world, workers, drop_last):
     layout = ds.sampling_layout()
     if drop_last and rows < world:  # nothing to give every rank the same number of rows: refused, not an empty epoch
         with pytest.raises(ConfigError, match=f"^{rows} rows cannot be split over {world} ranks with drop_last=True$"):
-            plan_epoch(layout, seed=3, epoch=1, batch_size=5, world_size=world, rank=0, num_workers=workers, drop_last=True)
+            plan_epoch(
+                layout, seed=3, epoch=1, batch_size=5, world_size=world, rank=0, num_workers=workers, drop_last=True
+            )
         return
     plans = [plan_epoch(layout, seed=3, epoch=1, batch_size=5, world_size=world, rank=r, num_workers=workers,
                         window_shards=2, drop_last=drop_last) for r in range(world)]
@@ -363,7 +369,8 @@ def test_lent_batches_are_never_overwritten_while_referenced(cache):
         if i % 3 == 0:
             held.append(b)  # a trainer that keeps whole batches
         else:
-            views.append((rows_of(b).copy(), b["teacher/hidden"][1:3], b["inputs/image"].numpy()[:2]))  # or parts of them
+            # or parts of them
+            views.append((rows_of(b).copy(), b["teacher/hidden"][1:3], b["inputs/image"].numpy()[:2]))
     for b in held:
         check_batch(b, data)
     for rows, hidden, image in views:
@@ -556,4 +563,6 @@ def test_memory_stays_bounded_on_a_cache_larger_than_the_window(tmp_path):
     assert max(s.peak_window_bytes for s in per_worker) <= 2 * shard_bytes  # one window, two while straddling
     assert loader.read_stats().amplification <= 1.1
     growth = max(rss) - rss[1]
-    assert growth < 30 * 2**20, f"resident memory grew by {growth / 2**20:.0f} MiB over a {64 * shard_bytes / 2**20:.0f} MiB epoch"
+    assert growth < 30 * 2**20, (
+        f"resident memory grew by {growth / 2**20:.0f} MiB over a {64 * shard_bytes / 2**20:.0f} MiB epoch"
+    )

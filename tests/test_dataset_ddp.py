@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ import xxhash
 from cachekit.dataset import CacheDataset
 from cachekit.sampler import CacheSampler
 
+from .conftest import free_port
 from .test_dataset import build, source_bits
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,11 +29,6 @@ WORKER = Path(__file__).with_name("_ddp_dataset_worker.py")
 K = 3
 ROWS = (192, 203)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def torchrun(*args: str) -> None:

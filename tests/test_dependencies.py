@@ -101,7 +101,9 @@ def pyproject() -> dict:
 def test_every_library_import_is_declared_and_every_dependency_imported(pyproject) -> None:
     missing, unused = undeclared_and_unused(pyproject)
     assert not missing, f"imported by the library but not in [project].dependencies: {missing}"
-    assert not unused, f"declared in [project].dependencies but imported nowhere (add to RUNTIME_ONLY with a reason?): {unused}"
+    assert not unused, (
+        f"declared in [project].dependencies but imported nowhere (add to RUNTIME_ONLY with a reason?): {unused}"
+    )
     assert set(RUNTIME_ONLY) <= set(declared(pyproject)), "a RUNTIME_ONLY entry is no longer declared"
 
 
@@ -120,7 +122,9 @@ def test_every_test_import_is_declared(pyproject) -> None:
     local = {p.stem for p in tests.glob("*.py")}
     dists, unknown = distributions(third_party(imported_modules([tests]), local))
     allowed = set(declared(pyproject)) | set(declared(pyproject, "test"))
-    missing = unknown + [f"{d} (imported by {', '.join(sorted(f))})" for d, f in sorted(dists.items()) if d not in allowed]
+    missing = unknown + [
+        f"{d} (imported by {', '.join(sorted(f))})" for d, f in sorted(dists.items()) if d not in allowed
+    ]
     assert not missing, f"imported by the tests but in neither [project].dependencies nor the test extra: {missing}"
 
 

@@ -44,8 +44,17 @@ def unusual(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any]]:
     torch.set_float32_matmul_precision("medium")
     cudnn.allow_tf32 = False
     expected = _state()
-    assert expected == {"threads": 3, "algorithms": True, "warn_only": True, "benchmark": True, "cudnn_deterministic": False,
-                        "matmul_tf32": True, "cudnn_tf32": False, "precision": "medium", "cublas": ":16:8"}
+    assert expected == {
+        "threads": 3,
+        "algorithms": True,
+        "warn_only": True,
+        "benchmark": True,
+        "cudnn_deterministic": False,
+        "matmul_tf32": True,
+        "cudnn_tf32": False,
+        "precision": "medium",
+        "cublas": ":16:8",
+    }
     yield expected
     torch.set_num_threads(saved["threads"])
     torch.use_deterministic_algorithms(saved["algorithms"], warn_only=saved["warn_only"])
@@ -107,7 +116,9 @@ def test_the_newer_precision_api_is_put_back_exactly() -> None:
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
 
 
-def test_build_and_recompute_leave_the_callers_settings(unusual: dict[str, Any], toy_root: Path, tmp_path: Path) -> None:
+def test_build_and_recompute_leave_the_callers_settings(
+    unusual: dict[str, Any], toy_root: Path, tmp_path: Path
+) -> None:
     """A trainer that builds a cache and recomputes it as a library keeps its threads and flags; the
     build still ran under the settings it records (the recompute is bitwise)."""
     from cachekit.reader import CacheReader

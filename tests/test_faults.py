@@ -118,8 +118,24 @@ def test_server_never_serves_journal_or_temporary_files(cache: Path, tmp_path: P
 
 
 def _cli_build(toy: Path, out: Path, *extra: str, check: int | None = 0) -> subprocess.CompletedProcess[str]:
-    return run_cli("build", "--dataset", str(toy), "--teacher", "synthetic-cogact", "--out", str(out), "--num-workers", "0",
-                   "--quiet", "--shard-rows", "16", "--batch-size", "4", *extra, check=check)
+    return run_cli(
+        "build",
+        "--dataset",
+        str(toy),
+        "--teacher",
+        "synthetic-cogact",
+        "--out",
+        str(out),
+        "--num-workers",
+        "0",
+        "--quiet",
+        "--shard-rows",
+        "16",
+        "--batch-size",
+        "4",
+        *extra,
+        check=check,
+    )
 
 
 def test_resume_of_a_sealed_cache_removes_the_journal(toy_root: Path, tmp_path: Path) -> None:
@@ -143,7 +159,9 @@ def test_resume_of_a_sealed_cache_removes_the_journal(toy_root: Path, tmp_path: 
 def small_fs(path: Path, size: str) -> Iterator[Path]:
     """A real tmpfs of ``size`` mounted at ``path`` (needs root; the test is skipped otherwise)."""
     path.mkdir(parents=True)
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True
+    )
     if res.returncode:
         pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
     try:
@@ -162,7 +180,8 @@ def test_build_checks_free_space_before_starting(toy_root: Path, tmp_path: Path)
         from cachekit.writer import row_bytes
 
         rows = json.loads((toy_root / "meta" / "info.json").read_text())["total_frames"]
-        need = rows * row_bytes(resolve_arrays(load_teacher("synthetic-cogact"), 16, 16))  # logical size, digests included
+        # logical size, digests included
+        need = rows * row_bytes(resolve_arrays(load_teacher("synthetic-cogact"), 16, 16))
         assert need > 1 << 20
         assert "\n" not in line and line.startswith(f"cachekit build: error: not enough space for {out}: "), line
         assert line.endswith(f"free there, the build needs up to {need / 1e6:.2f} MB ({need:,} bytes) "
@@ -203,6 +222,9 @@ def test_disk_filled_during_a_build_is_one_line_and_exit_74(toy_root: Path, tmp_
         def fill() -> None:  # another process filling the disk once the build has created its output
             while not (out / "zarr.json").exists() and not stop.is_set():
                 time.sleep(0.001)
+            # a torn temporary file as a zarr write in flight leaves it: the failed build must remove it
+            with contextlib.suppress(OSError):
+                (out / f"zarr.{uuid.uuid4().hex}.partial").write_bytes(b"{")
             with open(fs / "filler", "wb") as f, contextlib.suppress(OSError):
                 while True:
                     f.write(b"\0" * (1 << 20))
@@ -228,7 +250,9 @@ def test_read_only_output_is_an_io_error(toy_root: Path, tmp_path: Path) -> None
         subprocess.run(["mount", "-o", "remount,ro", str(fs)], check=True)
         res = _cli_build(toy_root, fs / "c.zarr", check=EXIT_IO)
         line = res.stderr.strip()
-        assert "\n" not in line and line.startswith(f"cachekit build: error: read-only file system: {fs / 'c.zarr'}"), line
+        assert "\n" not in line and line.startswith(f"cachekit build: error: read-only file system: {fs / 'c.zarr'}"), (
+            line
+        )
 
 
 # -- smaller ones: indices, states, flags, pipes, internal errors --------------------------------------------
@@ -300,7 +324,7 @@ def test_closed_output_pipe_is_quiet(cache: Path) -> None:
 def test_uncaught_exception_is_an_internal_error(cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import cachekit.info
 
-    def broken(location: str) -> None:
+    def broken(location: str, **options: object) -> None:
         raise KeyError("arrays")  # what a bug looks like: an exception no cachekit code raises on purpose
 
     monkeypatch.setattr(cachekit.info, "cache_info", broken)

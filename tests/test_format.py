@@ -155,7 +155,9 @@ def test_round_trip_is_bitwise(tmp_path_factory: pytest.TempPathFactory, layout:
         for name, want in data.items():
             assert_bitwise(out[name], want[a:b], f"{name} rows [{a},{b})")
 
-    idx = np.array(draws.draw(st.lists(st.integers(0, rows - 1), min_size=0, max_size=60), label="indices"), dtype=np.int64)
+    idx = np.array(
+        draws.draw(st.lists(st.integers(0, rows - 1), min_size=0, max_size=60), label="indices"), dtype=np.int64
+    )
     names = draws.draw(st.lists(st.sampled_from(sorted(data)), min_size=1, unique=True), label="names")
     out = r.read_indices(idx, names)
     assert sorted(out) == sorted(names)
@@ -270,11 +272,15 @@ def test_fingerprints_match_an_independent_xxhash_computation(fp_base, fp_data) 
     assert fp_base.array_fingerprints["teacher/hidden"] == h.hexdigest()
 
     for spec in fp_base.arrays:
-        assert fp_base.array_fingerprints[spec.name] == independent_array_fingerprint(spec.name, spec.dtype, fp_data[spec.name])
+        assert fp_base.array_fingerprints[spec.name] == independent_array_fingerprint(
+            spec.name, spec.dtype, fp_data[spec.name]
+        )
     assert fp_base.fingerprint == independent_cache_fingerprint(fp_base.array_fingerprints)
     for rec in fp_base.shards:  # shard fingerprints: xxh3_128 of the shard's little-endian row digests
         for name, arr in fp_data.items():
-            want = xxhash.xxh3_128_hexdigest(struct.pack(f"<{rec.stop - rec.start}Q", *independent_row_digests(arr[rec.start:rec.stop])))
+            want = xxhash.xxh3_128_hexdigest(
+                struct.pack(f"<{rec.stop - rec.start}Q", *independent_row_digests(arr[rec.start : rec.stop]))
+            )
             assert rec.fingerprints[name] == want, (name, rec.index)
 
 
@@ -289,17 +295,30 @@ def test_stored_row_digests_are_xxh3_64_of_each_row(fp_base, fp_data, fp_base_pa
     "shard_rows, chunk_rows, codecs",
     [
         pytest.param(16, 8, "zstd", id="same-shards-zstd"),
-        pytest.param(16, {"teacher/hidden": 16, "inputs/image": 2, "targets/token_ids": 4,
-                          "inputs/mask": 1, "targets/actions": 8, "index/frame": 16}, "mixed", id="same-shards-other-chunks-mixed-codecs"),
+        pytest.param(
+            16,
+            {
+                "teacher/hidden": 16,
+                "inputs/image": 2,
+                "targets/token_ids": 4,
+                "inputs/mask": 1,
+                "targets/actions": 8,
+                "index/frame": 16,
+            },
+            "mixed",
+            id="same-shards-other-chunks-mixed-codecs",
+        ),
         pytest.param(32, 32, "blosc-lz4-byteshuffle", id="bigger-shards-blosc"),
         pytest.param(7, 7, "blosc-zstd", id="odd-shards-blosc-zstd"),
         pytest.param(70, 5, "none", id="one-shard"),
     ],
 )
-def test_fingerprints_do_not_depend_on_storage(fp_base, fp_data, tmp_path: Path, shard_rows, chunk_rows, codecs) -> None:
+def test_fingerprints_do_not_depend_on_storage(
+    fp_base, fp_data, tmp_path: Path, shard_rows, chunk_rows, codecs
+) -> None:
     names = list(fp_data)
     if codecs == "mixed":
-        codec_map = {n: CODECS[c] for n, c in zip(names, [*CODEC_NAMES, *CODEC_NAMES])}
+        codec_map = {n: CODECS[c] for n, c in zip(names, [*CODEC_NAMES, *CODEC_NAMES], strict=False)}
     else:
         codec_map = {n: CODECS[codecs] for n in names}
     m = write_cache(tmp_path / "c.zarr", fp_data, shard_rows=shard_rows, chunk_rows=chunk_rows, codecs=codec_map)
@@ -327,8 +346,12 @@ def _flip_one_byte(arr: np.ndarray, row: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("position", ["first", "middle", "last"])
-@pytest.mark.parametrize("array", ["teacher/hidden", "inputs/image", "targets/token_ids", "inputs/mask", "targets/actions", "index/frame"])
-def test_one_changed_byte_changes_exactly_its_fingerprints(fp_base, fp_data, tmp_path: Path, array: str, position: str) -> None:
+@pytest.mark.parametrize(
+    "array", ["teacher/hidden", "inputs/image", "targets/token_ids", "inputs/mask", "targets/actions", "index/frame"]
+)
+def test_one_changed_byte_changes_exactly_its_fingerprints(
+    fp_base, fp_data, tmp_path: Path, array: str, position: str
+) -> None:
     row = {"first": 0, "middle": FP_ROWS // 2, "last": FP_ROWS - 1}[position]
     changed = dict(fp_data)
     changed[array] = _flip_one_byte(fp_data[array], row)
@@ -343,9 +366,12 @@ def test_one_changed_byte_changes_exactly_its_fingerprints(fp_base, fp_data, tmp
         else:
             assert m.array_fingerprints[name] == fp_base.array_fingerprints[name], name
     shard = row // 16
-    for rec, base in zip(m.shards, fp_base.shards):
+    for rec, base in zip(m.shards, fp_base.shards, strict=True):
         for name in fp_data:
-            assert (rec.fingerprints[name] != base.fingerprints[name]) == (name == array and rec.index == shard), (name, rec.index)
+            assert (rec.fingerprints[name] != base.fingerprints[name]) == (name == array and rec.index == shard), (
+                name,
+                rec.index,
+            )
     r = CacheReader(str(tmp_path / "c.zarr"))
     assert_bitwise(r.read_indices([row], [array])[array], changed[array][row:row + 1], array)
 
@@ -375,7 +401,9 @@ def test_zarr_python_reads_every_array_bitwise(interop_cache) -> None:
 def test_tensorstore_reads_every_array_bitwise(interop_cache) -> None:
     path, data = interop_cache
     for name, want in data.items():
-        t = ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / name)}}, open=True, read=True).result()
+        t = ts.open(
+            {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / name)}}, open=True, read=True
+        ).result()
         assert tuple(t.shape) == want.shape
         got = np.asarray(t.read().result())
         assert_bitwise(got, want, name)
@@ -503,8 +531,11 @@ def test_zarr_group_without_manifest(tmp_path: Path) -> None:
 def test_unknown_array_names(small_cache) -> None:
     path, _ = small_cache
     r = CacheReader(str(path))
-    for call in (lambda: r.read_shard(0, ["teacher/nope"]), lambda: r.read_indices([1, 2], ["teacher/hidden", "teacher/nope"]),
-                 lambda: r.read_rows(0, 3, ["teacher/nope"])):
+    for call in (
+        lambda: r.read_shard(0, ["teacher/nope"]),
+        lambda: r.read_indices([1, 2], ["teacher/hidden", "teacher/nope"]),
+        lambda: r.read_rows(0, 3, ["teacher/nope"]),
+    ):
         with pytest.raises(UnknownArrayError, match="'teacher/nope'") as e:
             call()
         assert "teacher/hidden" in str(e.value)  # it says what the cache does hold
@@ -642,7 +673,9 @@ def test_two_processes_write_disjoint_shards(tmp_path: Path) -> None:
     path = tmp_path / "mp.zarr"
     create_writer(path, data, shard_rows=16, chunk_rows=8).close()  # create only; children write
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=write_shards_in_process, args=(str(path), shards, data)) for shards in ([0, 2, 4], [1, 3])]
+    procs = [
+        ctx.Process(target=write_shards_in_process, args=(str(path), shards, data)) for shards in ([0, 2, 4], [1, 3])
+    ]
     for p in procs:
         p.start()
     for p in procs:

@@ -165,8 +165,11 @@ def test_graph_sees_the_package() -> None:
     assert "cachekit.teachers" in graph["cachekit.source"]  # from .teachers.base: teachers/__init__ runs first
     assert "cachekit.teachers.base" in graph["cachekit.source"]
     assert graph["cachekit.__main__"] == {"cachekit.cli"}
-    assert not graph["cachekit.cli"] - {"cachekit", "cachekit.cli_models"}, graph["cachekit.cli"]  # the CLI imports lazily
+    # the CLI imports lazily
+    cli_halves = {"cachekit", "cachekit.cli_models", "cachekit.cli_teachers"}
+    assert not graph["cachekit.cli"] - cli_halves, graph["cachekit.cli"]
     assert not graph["cachekit.cli_models"] - {"cachekit"}, graph["cachekit.cli_models"]  # its model-side half too
+    assert not graph["cachekit.cli_teachers"] - {"cachekit", "cachekit.cli_models"}, graph["cachekit.cli_teachers"]
 
 
 def test_finds_a_cycle_and_ignores_deferred_imports(tmp_path: Path) -> None:

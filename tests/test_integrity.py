@@ -122,7 +122,9 @@ def assert_never_wrong(path: Path, data: dict[str, np.ndarray]) -> int:
                 raised += 1
                 continue
             a, b = rows_of(shard)
-            assert np.array_equal(as_bytes(out), as_bytes(data[name][a:b])), f"wrong data returned silently: {name} shard {shard}"
+            assert np.array_equal(as_bytes(out), as_bytes(data[name][a:b])), (
+                f"wrong data returned silently: {name} shard {shard}"
+            )
     return raised
 
 
@@ -223,7 +225,9 @@ def test_a_flipped_byte_is_caught(cache, obj: str, where: str) -> None:
     if name != CHECKSUMS:
         assert e.value.array == name
         assert f"array {name}" in str(e.value) and f"shard {shard}" in str(e.value)
-        a, _ = rows_of(shard)  # the first chunk again, through the ranged (partial) read path
+        # the first chunk again, through read_indices (a local cache maps the shard whole; the chunk-by-chunk
+        # path of partly wanted shards is tested over file:// URLs in tests/test_row_reads.py)
+        a, _ = rows_of(shard)
         with pytest.raises(ChecksumError):
             CacheReader(str(path)).read_indices(np.arange(a, a + CHUNK_ROWS[name]), [name])
         others = [n for n in ARRAYS if n != name]
@@ -295,7 +299,9 @@ def test_cli_verify_intact(pristine) -> None:
 
 def test_cli_verify_corrupted(cache) -> None:
     path, data = cache
-    flip(path, shard_object("teacher/hidden", 1), damage_position(path, shard_object("teacher/hidden", 1), "chunk", data))
+    flip(
+        path, shard_object("teacher/hidden", 1), damage_position(path, shard_object("teacher/hidden", 1), "chunk", data)
+    )
     flip(path, shard_object("inputs/image", 3), damage_position(path, shard_object("inputs/image", 3), "index", data))
     proc = run_cli("verify", str(path), check=1, subprocess_=True)  # python -m cachekit
     no_traceback(proc)
@@ -417,7 +423,9 @@ def test_cli_diff_both_damaged_manifest(pristine, tmp_path: Path) -> None:
     proc = run_cli("diff", str(path), str(copy), check=1)
     no_traceback(proc)
     lines = proc.stdout.strip().splitlines()
-    assert len(lines) == 2 and lines[0].startswith(f"damaged (second cache, {copy}): ") and "manifest" in lines[0], lines
+    assert len(lines) == 2 and lines[0].startswith(f"damaged (second cache, {copy}): ") and "manifest" in lines[0], (
+        lines
+    )
     assert lines[1].startswith("not identical: the second cache is damaged")
 
 

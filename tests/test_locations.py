@@ -6,7 +6,6 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from cachekit.reader import CacheReader
@@ -16,7 +15,9 @@ from .conftest import run_cli
 FAST = ["--num-workers", "0", "--quiet", "--shard-rows", "16", "--batch-size", "4", "--teacher", "synthetic-cogact"]
 
 
-def test_repo_id_resolves_from_the_local_lerobot_cache(toy_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_repo_id_resolves_from_the_local_lerobot_cache(
+    toy_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import lerobot.utils.constants as constants
 
     home = tmp_path / "lerobot-home"

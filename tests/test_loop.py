@@ -39,7 +39,10 @@ def exact_mcnemar(b: int, c: int) -> float:
     return min(1.0, 2 * tail)
 
 
-@pytest.mark.parametrize(("only_a", "only_b", "expected"), [(2, 8, 112 / 1024), (0, 6, 2 / 64), (0, 12, 2 / 4096), (5, 5, 1.0), (7, 1, 18 / 256)])
+@pytest.mark.parametrize(
+    ("only_a", "only_b", "expected"),
+    [(2, 8, 112 / 1024), (0, 6, 2 / 64), (0, 12, 2 / 4096), (5, 5, 1.0), (7, 1, 18 / 256)],
+)
 def test_mcnemar_exact_against_binomial_sums(only_a, only_b, expected):
     a, b = pair(only_a, only_b)
     s = compare(a, b)
@@ -57,7 +60,16 @@ def test_no_discordant_pairs_is_p_one():
 
 
 def test_stars_thresholds():
-    assert [stars(p) for p in (0.2, 0.05, 0.049, 0.01, 0.0099, 0.001, 0.00099, float("nan"))] == ["", "", "*", "*", "**", "**", "***", ""]
+    assert [stars(p) for p in (0.2, 0.05, 0.049, 0.01, 0.0099, 0.001, 0.00099, float("nan"))] == [
+        "",
+        "",
+        "*",
+        "*",
+        "**",
+        "**",
+        "***",
+        "",
+    ]
 
 
 def t3_two_sided(t: float) -> float:
@@ -113,12 +125,19 @@ def test_stats_cli_files_json_and_errors(tmp_path):
     assert out["p"] == pytest.approx(2 / 64) and out["stars"] == "*" and out["test"] == "McNemar exact"
     text = run_cli("stats", str(tmp_path / "a.json"), str(tmp_path / "b.json")).stdout
     assert "+54.5 points" in text and "p = 0.03125 *" in text
-    write_outcomes(RolloutReport(model="C", env="toy", seed=1, episodes=11, variants=1, max_steps=5, outcomes=outcomes([1] * 11, seed=1)),
-                   tmp_path / "c")
+    write_outcomes(
+        RolloutReport(
+            model="C", env="toy", seed=1, episodes=11, variants=1, max_steps=5, outcomes=outcomes([1] * 11, seed=1)
+        ),
+        tmp_path / "c",
+    )
     bad = run_cli("stats", str(tmp_path / "a.json"), str(tmp_path / "c.json"), check=2)
     assert "do not pair: episode 0" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     (tmp_path / "junk.json").write_text("{}")
-    assert "not an outcomes file" in run_cli("stats", str(tmp_path / "junk.json"), str(tmp_path / "a.json"), check=2).stderr
+    assert (
+        "not an outcomes file"
+        in run_cli("stats", str(tmp_path / "junk.json"), str(tmp_path / "a.json"), check=2).stderr
+    )
 
 
 # -- rollouts --------------------------------------------------------------------------------------
@@ -150,8 +169,20 @@ def oft_model(toy_root, tmp_path_factory) -> tuple[Path, Path]:
     """tiny-oft saved as a checkpoint, and a cache of the toy dataset built with it (its statistics)."""
     d = tmp_path_factory.mktemp("oft")
     run_cli("init-teacher", "tiny-oft", str(d / "model"))
-    run_cli("build", "--dataset", str(toy_root), "--teacher", str(d / "model"), "--out", str(d / "cache.zarr"), "--quiet",
-            "--num-workers", "0", "--shard-rows", "64")
+    run_cli(
+        "build",
+        "--dataset",
+        str(toy_root),
+        "--teacher",
+        str(d / "model"),
+        "--out",
+        str(d / "cache.zarr"),
+        "--quiet",
+        "--num-workers",
+        "0",
+        "--shard-rows",
+        "64",
+    )
     return d / "model", d / "cache.zarr"
 
 
@@ -165,7 +196,11 @@ def test_unnormalize_inverts_the_targets(oft_model, toy_root):
     t = policy.teacher
     data = load_toy_dataset(toy_root).hf_dataset.data
     raw = np.asarray(data.column("action").combine_chunks().flatten(), np.float32).reshape(len(data), -1)[:8]
-    obs = {"image": np.zeros((64, 64, 3), np.uint8), "wrist_image": np.zeros((64, 64, 3), np.uint8), "state": np.zeros(8, np.float32)}
+    obs = {
+        "image": np.zeros((64, 64, 3), np.uint8),
+        "wrist_image": np.zeros((64, 64, 3), np.uint8),
+        "state": np.zeros(8, np.float32),
+    }
     row = observation_row(obs, "move to the red target", 0, 8, 0)
     row = type(row)(**{**row.__dict__, "actions": raw})
     back = unnormalize(t, t.prepare(row)["targets/actions"])
@@ -179,15 +214,45 @@ def test_unnormalize_inverts_the_targets(oft_model, toy_root):
 @pytest.mark.parametrize("execute", [None, 3])
 def test_model_rollout_pairs_and_repeats(oft_model, tmp_path, execute):
     model, cache = oft_model
-    args = ["rollout", "--model", str(model), "--stats", str(cache), "--episodes", "2", "--variants", "2", "--max-steps", "6",
-            "--seed", "5", "--quiet", "--json"] + (["--execute", str(execute)] if execute else [])
+    args = [
+        "rollout",
+        "--model",
+        str(model),
+        "--stats",
+        str(cache),
+        "--episodes",
+        "2",
+        "--variants",
+        "2",
+        "--max-steps",
+        "6",
+        "--seed",
+        "5",
+        "--quiet",
+        "--json",
+    ] + (["--execute", str(execute)] if execute else [])
     r1 = json.loads(run_cli(*args, "--out", str(tmp_path / "m1")).stdout)
     r2 = json.loads(run_cli(*args, "--out", str(tmp_path / "m2.json")).stdout)
     strip = [{k: v for k, v in o.items() if k != "wall_s"} for o in r1["outcomes"]]
     assert strip == [{k: v for k, v in o.items() if k != "wall_s"} for o in r2["outcomes"]]
     assert all(o["steps"] == 6 and not o["success"] for o in r1["outcomes"])  # random weights never reach a target
-    expert = json.loads(run_cli("rollout", "--model", "expert", "--episodes", "2", "--variants", "2", "--seed", "5", "--quiet",
-                                "--json", "--out", str(tmp_path / "e")).stdout)
+    expert = json.loads(
+        run_cli(
+            "rollout",
+            "--model",
+            "expert",
+            "--episodes",
+            "2",
+            "--variants",
+            "2",
+            "--seed",
+            "5",
+            "--quiet",
+            "--json",
+            "--out",
+            str(tmp_path / "e"),
+        ).stdout
+    )
     assert [(o["initial_state"], o["variant"], o["seed"], o["task"]) for o in expert["outcomes"]] == \
         [(o["initial_state"], o["variant"], o["seed"], o["task"]) for o in r1["outcomes"]]
     s = json.loads(run_cli("stats", str(tmp_path / "e.json"), str(tmp_path / "m1.csv"), "--clustered", "--json").stdout)
@@ -216,13 +281,40 @@ def test_cogact_rollout_is_deterministic(toy_root, tmp_path):
     from cachekit.toy import ToyEnv
 
     run_cli("init-teacher", "tiny-cogact", str(tmp_path / "model"))
-    run_cli("build", "--dataset", str(toy_root), "--teacher", str(tmp_path / "model"), "--out", str(tmp_path / "c.zarr"), "--quiet",
-            "--num-workers", "0", "--shard-rows", "64")
-    args = ["rollout", "--model", str(tmp_path / "model"), "--stats", str(tmp_path / "c.zarr"), "--episodes", "1", "--variants", "2",
-            "--max-steps", "20", "--quiet", "--json"]
+    run_cli(
+        "build",
+        "--dataset",
+        str(toy_root),
+        "--teacher",
+        str(tmp_path / "model"),
+        "--out",
+        str(tmp_path / "c.zarr"),
+        "--quiet",
+        "--num-workers",
+        "0",
+        "--shard-rows",
+        "64",
+    )
+    args = [
+        "rollout",
+        "--model",
+        str(tmp_path / "model"),
+        "--stats",
+        str(tmp_path / "c.zarr"),
+        "--episodes",
+        "1",
+        "--variants",
+        "2",
+        "--max-steps",
+        "20",
+        "--quiet",
+        "--json",
+    ]
     r1 = json.loads(run_cli(*args, "--out", str(tmp_path / "r1")).stdout)["outcomes"]
     r2 = json.loads(run_cli(*args, "--out", str(tmp_path / "r2")).stdout)["outcomes"]
-    assert [{k: v for k, v in o.items() if k != "wall_s"} for o in r1] == [{k: v for k, v in o.items() if k != "wall_s"} for o in r2]
+    assert [{k: v for k, v in o.items() if k != "wall_s"} for o in r1] == [
+        {k: v for k, v in o.items() if k != "wall_s"} for o in r2
+    ]
     policy = load_policy(str(tmp_path / "model"), stats=str(tmp_path / "c.zarr"))
     env = ToyEnv()
     obs = env.reset(3, 2)
@@ -248,18 +340,57 @@ def test_rollout_errors(oft_model, tmp_path):
         assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_libero_observation_as_oft_evaluates_it():
+    """What the LIBERO adapter makes of lerobot's LiberoEnv observation (its _format_raw_obs layout), without
+    the simulator: both views rotated 180 degrees, 8-D proprio = eef position, axis-angle, gripper qpos."""
+    from cachekit.loop.libero import LiberoWorld, libero_state
+
+    s = math.sqrt(0.5)
+    for quat, axis_angle in (((0.0, 0.0, s, s), (0.0, 0.0, math.pi / 2)),  # (x, y, z, w): 90 degrees about z
+                             ((1.0, 0.0, 0.0, 0.0), (math.pi, 0.0, 0.0)),  # w = 0: half a turn about x
+                             ((0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0))):  # identity
+        state = {"eef": {"pos": np.array([0.1, -0.2, 0.9]), "quat": np.array(quat), "mat": np.eye(3)},
+                 "gripper": {"qpos": np.array([0.04, -0.03]), "qvel": np.zeros(2)},
+                 "joints": {"pos": np.zeros(7), "vel": np.zeros(7)}}
+        got = libero_state(state)
+        assert got.dtype == np.float32 and got.shape == (8,)
+        np.testing.assert_allclose(got, np.array([0.1, -0.2, 0.9, *axis_angle, 0.04, -0.03], np.float32), atol=1e-6)
+    rng = np.random.default_rng(0)
+    agent, wrist = rng.integers(0, 256, (2, 256, 256, 3), dtype=np.uint8)
+    world = LiberoWorld.__new__(LiberoWorld)  # the simulator is not installed here; _observation needs none
+    obs = world._observation({"pixels": {"image": agent, "image2": wrist}, "robot_state": state})
+    assert np.array_equal(obs["image"], np.rot90(agent, 2)) and np.array_equal(obs["wrist_image"], np.rot90(wrist, 2))
+    assert obs["image"].flags["C_CONTIGUOUS"] and np.array_equal(obs["state"], libero_state(state))
+
+
 # -- latency ---------------------------------------------------------------------------------------
 
 
-def llama_params(V: int, D: int, I: int, L: int) -> int:
+def llama_params(V: int, D: int, I: int, L: int) -> int:  # noqa: E741  (I: the MLP width)
     """Llama parameters by hand: embeddings + L x (q, k, v, o, gate, up, down, 2 norms) + final norm + LM head."""
     return V * D + L * (4 * D * D + 3 * D * I + 2 * D) + D + V * D
 
 
 def test_bench_latency_on_tiny_models(oft_model, tmp_path):
     model, _ = oft_model
-    rep = json.loads(run_cli("bench-latency", "--model", str(model), "--teacher", str(model), "--passes", "2", "--repeats", "2",
-                             "--warmup", "1", "--threads", "1", "--json").stdout)
+    rep = json.loads(
+        run_cli(
+            "bench-latency",
+            "--model",
+            str(model),
+            "--teacher",
+            str(model),
+            "--passes",
+            "2",
+            "--repeats",
+            "2",
+            "--warmup",
+            "1",
+            "--threads",
+            "1",
+            "--json",
+        ).stdout
+    )
     s, t = rep["student"], rep["teacher"]
     assert s["backbone_params"] == t["backbone_params"] == llama_params(128, 64, 172, 2) == 115_520
     assert rep["retained_params"] == 1.0
@@ -270,8 +401,19 @@ def test_bench_latency_on_tiny_models(oft_model, tmp_path):
 
 def test_bench_latency_cogact_and_errors(tmp_path, oft_model):
     run_cli("init-teacher", "tiny-cogact", str(tmp_path / "cogact"))
-    text = run_cli("bench-latency", "--model", str(tmp_path / "cogact"), "--passes", "1", "--repeats", "1", "--warmup", "0",
-                   "--batch", "2").stdout
+    text = run_cli(
+        "bench-latency",
+        "--model",
+        str(tmp_path / "cogact"),
+        "--passes",
+        "1",
+        "--repeats",
+        "1",
+        "--warmup",
+        "0",
+        "--batch",
+        "2",
+    ).stdout
     assert "cogact, batch 2, cpu" in text
     model, _ = oft_model
     for args, msg in [(["--model", str(model), "--teacher", str(tmp_path / "cogact")], "is a cogact model"),
@@ -285,12 +427,14 @@ def test_bench_latency_cogact_and_errors(tmp_path, oft_model):
 
 
 @pytest.mark.slow
-def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path):
-    """./dev demo's whole pipeline, tiny: every stage runs, the cache checks pass, files and table agree, reruns reuse."""
+@pytest.mark.parametrize("family", ["oft", "cogact"])
+def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path, family):
+    """./dev demo's whole pipeline, tiny, for both teacher families: every stage runs, the cache checks pass,
+    files and table agree, reruns reuse."""
     from cachekit.paper import PaperOptions, run_paper
 
     opts = dict(episodes=2, heldout_episodes=1, teacher_steps=2, batch_size=4, ratios=(0.5,), criteria=("magnitude",),
-                recovery_steps=1, rollout_episodes=2, variants=2, progress=False)
+                recovery_steps=1, rollout_episodes=2, variants=2, progress=False, family=family)
     lines: list[str] = []
     res = run_paper(PaperOptions(out=str(tmp_path / "demo"), **opts), log=lines.append)
     out = tmp_path / "demo"
@@ -302,9 +446,25 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path):
     assert row["effective"] == pruning["effective_reduction"] > 0
     for name in ("expert", "teacher", "magnitude-50", "magnitude-50-sft-s0", "magnitude-50-sft+kd-s0"):
         got = read_outcomes(out / "rollouts" / f"{name}.json")
-        assert len(got) == 4 and [o.key() for o in got] == [o.key() for o in read_outcomes(out / "rollouts" / "expert.csv")]
+        assert len(got) == 4 and [o.key() for o in got] == [
+            o.key() for o in read_outcomes(out / "rollouts" / "expert.csv")
+        ]
     rate = lambda n: sum(o.success for o in read_outcomes(out / "rollouts" / f"{n}.json")) / 4  # noqa: E731
-    assert (row["none"], row["sft"], row["sft+kd"]) == (rate("magnitude-50"), rate("magnitude-50-sft-s0"), rate("magnitude-50-sft+kd-s0"))
+    assert (row["none"], row["sft"], row["sft+kd"]) == (
+        rate("magnitude-50"),
+        rate("magnitude-50-sft-s0"),
+        rate("magnitude-50-sft+kd-s0"),
+    )
+    assert json.loads((out / "runs" / "teacher" / "final" / "config.json").read_text())["cachekit_family"] == family
+    import torch
+
+    from cachekit.teachers import load_teacher
+
+    # the teacher learns its head from the random init too (CogACT's DiT as well, whatever recovery's default)
+    before = load_teacher(str(out / "teachers" / "init")).model.state_dict()
+    after = load_teacher(str(out / "runs" / "teacher" / "final")).model.state_dict()
+    head = [k for k in before if k.startswith("action_head." if family == "oft" else "action_model.")]
+    assert head and all(not torch.equal(before[k], after[k]) for k in head if k.endswith(".weight"))
     md = (out / "results.md").read_text()
     assert "| magnitude | 50% |" in md and md.startswith("Closed-loop success on 2 x 2")
     assert (out / "success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -316,7 +476,10 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path):
     table = load_toy_dataset(out / "dataset").hf_dataset.data  # q01/q99 pooled over every frame, not per-episode means
     actions = np.asarray(table.column("action").combine_chunks().flatten(), np.float64).reshape(len(table), -1)
     stats = json.loads((out / "dataset" / "meta" / "stats.json").read_text())["action"]
-    assert stats["q99"] == np.quantile(actions, 0.99, axis=0).tolist() and stats["q01"] == np.quantile(actions, 0.01, axis=0).tolist()
+    assert (
+        stats["q99"] == np.quantile(actions, 0.99, axis=0).tolist()
+        and stats["q01"] == np.quantile(actions, 0.01, axis=0).tolist()
+    )
     again = run_paper(PaperOptions(out=str(out), **opts), log=lambda s: None)  # finished stages are reused: same table
     assert again["rows"] == json.loads(json.dumps(res["rows"], default=str))
     bad = run_cli("demo", "--out", str(tmp_path / "x"), "--ratios", "100", check=2)

@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 
 import cachekit.errors as errors
-from cachekit.reader import parse_manifest
 from cachekit.fingerprint import digest_json
+from cachekit.reader import parse_manifest
 
 CASES = Path(__file__).parent / "cases"
 EXAMPLE = json.loads((CASES / "example_manifest.json").read_text())
@@ -20,6 +20,9 @@ GOLDEN = json.loads((CASES / "manifests.json").read_text())
 
 
 def _apply(doc: dict[str, Any], op: dict[str, Any]) -> None:
+    if op["path"] == "":  # a field of the manifest itself
+        doc.pop(op["pop"])
+        return
     parts = [p.replace("~1", "/") for p in op["path"].split("/")]
     node: Any = doc
     for p in parts[:-1]:
@@ -40,7 +43,9 @@ def test_golden_manifest(case: dict[str, Any]) -> None:
         doc["manifest_digest"] = digest_json({k: v for k, v in doc.items() if k != "manifest_digest"})
     if case["error"] is None:
         m = parse_manifest({"cachekit": doc}, "golden")
-        assert m.format_version == 1
+        assert m.format_version == (
+            1 if "codec_choices" not in doc else 2
+        )  # v1: the same manifest without the v2 field
         return
     kind, text = case["error"]
     with pytest.raises(getattr(errors, kind)) as info:

@@ -82,7 +82,8 @@ def test_sigkilled_build_leaves_no_workers(toy_root: Path, tmp_path: Path) -> No
                             env={**os.environ, "HF_HUB_OFFLINE": "1"})
     journal = tmp_path / "c.zarr" / "_journal"
     # a committed shard of 8 one-row batches: both workers have delivered rows (round robin)
-    kill_and_check(proc, lambda: journal.is_dir() and any(journal.glob("*.json")), want=3)  # 2 workers + resource tracker
+    # 2 workers + resource tracker
+    kill_and_check(proc, lambda: journal.is_dir() and any(journal.glob("*.json")), want=3)
 
 
 LOADER = """
@@ -101,8 +102,12 @@ def test_sigkilled_loader_leaves_no_workers(tmp_path: Path) -> None:
     path = tmp_path / "c.zarr"
     write_cache(path, random_arrays(np.random.default_rng(7), 400), shard_rows=32, chunk_rows=8)
     flag = tmp_path / "ready"
-    proc = subprocess.Popen([sys.executable, "-c", LOADER, str(path), "spawn", str(flag)], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", LOADER, str(path), "spawn", str(flag)],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     kill_and_check(proc, flag.exists, want=2)
 
 
@@ -112,8 +117,12 @@ def test_sigkilled_server_supervisor_leaves_no_workers(tmp_path: Path) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", "2"],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", "2"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     served_at: list[float] = []
 
     def both_serving() -> bool:  # one worker answers; the other starts alongside: give it 3 s more

@@ -40,3 +40,15 @@ def test_plan_with_dataset_measures(toy_root: Path) -> None:
 
 def test_plan_needs_rows_or_dataset() -> None:
     assert "needs --dataset, or --rows" in run_cli("plan", "--teacher", "synthetic-oft", check=2).stderr
+
+
+def test_plan_is_a_model_and_json_is_its_dump() -> None:
+    from cachekit.plan import format_plan, plan
+    from cachekit.schemas import BuildPlan
+
+    p = plan("synthetic-oft", rows=1000, shard_rows=64)
+    assert isinstance(p, BuildPlan) and (p.rows, p.shards, p.measured, p.sample_rows) == (1000, 16, False, None)
+    res = run_cli("plan", "--teacher", "synthetic-oft", "--rows", "1000", "--shard-rows", "64", "--json")
+    assert res.stdout == p.model_dump_json(indent=2) + "\n" and BuildPlan.model_validate_json(res.stdout) == p
+    text = run_cli("plan", "--teacher", "synthetic-oft", "--rows", "1000", "--shard-rows", "64").stdout
+    assert text == format_plan(p) + "\n"

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from cachekit.recompute import ulps
 from cachekit.dtypes import numpy_dtype
+from cachekit.recompute import ulps
 
 from .conftest import REPO, free_port, run_cli
 
@@ -21,13 +21,29 @@ from .conftest import REPO, free_port, run_cli
 @pytest.fixture(scope="module")
 def cache(toy_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("rc") / "c.zarr"
-    run_cli("build", "--dataset", str(toy_root), "--teacher", "synthetic-oft", "--out", str(out), "--num-workers", "0", "--quiet",
-            "--shard-rows", "16", "--batch-size", "4")
+    run_cli(
+        "build",
+        "--dataset",
+        str(toy_root),
+        "--teacher",
+        "synthetic-oft",
+        "--out",
+        str(out),
+        "--num-workers",
+        "0",
+        "--quiet",
+        "--shard-rows",
+        "16",
+        "--batch-size",
+        "4",
+    )
     return out
 
 
 def test_same_teacher_is_bitwise(cache: Path) -> None:
-    res = json.loads(run_cli("verify", str(cache), "--recompute", "--shards", "2", "--teacher", "synthetic-oft", "--json").stdout)
+    res = json.loads(
+        run_cli("verify", str(cache), "--recompute", "--shards", "2", "--teacher", "synthetic-oft", "--json").stdout
+    )
     assert res["ok"] and len(res["shards"]) == 2 and res["shards"] == sorted(res["shards"])
     assert {a["array"]: a["differing"] for a in res["arrays"]} == {"teacher/hidden": 0, "teacher/actions": 0}
     hidden = next(a for a in res["arrays"] if a["array"] == "teacher/hidden")
@@ -43,28 +59,58 @@ def test_same_teacher_is_bitwise(cache: Path) -> None:
 def test_other_teacher_is_refused_unless_forced(cache: Path) -> None:
     res = run_cli("verify", str(cache), "--recompute", "--shards", "1", "--teacher", "synthetic-oft@1", check=2)
     assert "is not the teacher of" in res.stderr and "weights_digest" in res.stderr and "--force" in res.stderr
-    res = run_cli("verify", str(cache), "--recompute", "--shards", "1", "--teacher", "synthetic-oft@1", "--force", "--json", check=1)
+    res = run_cli(
+        "verify",
+        str(cache),
+        "--recompute",
+        "--shards",
+        "1",
+        "--teacher",
+        "synthetic-oft@1",
+        "--force",
+        "--json",
+        check=1,
+    )
     out = json.loads(res.stdout)
     assert not out["ok"] and out["forced"]
     hidden = next(a for a in out["arrays"] if a["array"] == "teacher/hidden")
     assert hidden["differing"] > 0.5 * hidden["elements"] and hidden["max_ulps"] > 0
-    loose = json.loads(run_cli("verify", str(cache), "--recompute", "--shards", "1", "--teacher", "synthetic-oft@1", "--force", "--tolerance",
-                               str(2**32), "--json").stdout)
+    loose = json.loads(
+        run_cli(
+            "verify",
+            str(cache),
+            "--recompute",
+            "--shards",
+            "1",
+            "--teacher",
+            "synthetic-oft@1",
+            "--force",
+            "--tolerance",
+            str(2**32),
+            "--json",
+        ).stdout
+    )
     assert loose["ok"]
 
 
 def test_bad_recompute_arguments(cache: Path) -> None:
     assert run_cli("verify", str(cache), "--recompute", "--shards", "1", check=2).stderr == (
-        "cachekit verify: error: --recompute needs --teacher (the checkpoint directory or name the cache was built with)\n")
-    assert run_cli("verify", str(cache), "--recompute", "--shards", "x", "--teacher", "synthetic-oft", check=2).stderr == (
-        "cachekit verify: error: --shards takes a number of shards or 'all', got 'x'\n")
-    assert run_cli("verify", str(cache), "--recompute", "--shards", "0", "--teacher", "synthetic-oft", check=2).stderr == (
-        "cachekit verify: error: --shards takes a positive number of shards or 'all', got 0\n")
+        "cachekit verify: error: --recompute needs --teacher (the checkpoint directory or name the cache was built "
+        "with)\n"
+    )
+    assert run_cli(
+        "verify", str(cache), "--recompute", "--shards", "x", "--teacher", "synthetic-oft", check=2
+    ).stderr == ("cachekit verify: error: --shards takes a number of shards or 'all', got 'x'\n")
+    assert run_cli(
+        "verify", str(cache), "--recompute", "--shards", "0", "--teacher", "synthetic-oft", check=2
+    ).stderr == ("cachekit verify: error: --shards takes a positive number of shards or 'all', got 0\n")
 
 
 def test_cache_named_after_recompute(cache: Path) -> None:
     # the cache path right after --recompute is the cache, never a shard count
-    res = json.loads(run_cli("verify", "--recompute", str(cache), "--shards", "1", "--teacher", "synthetic-oft", "--json").stdout)
+    res = json.loads(
+        run_cli("verify", "--recompute", str(cache), "--shards", "1", "--teacher", "synthetic-oft", "--json").stdout
+    )
     assert res["ok"] and len(res["shards"]) == 1 and res["location"] == str(cache)
 
 
@@ -88,13 +134,32 @@ def test_checkpoint_teacher_end_to_end(toy_root: Path, tmp_path: Path) -> None:
     assert (ckpt / "config.json").is_file() and (ckpt / "model.safetensors").is_file()
     assert "not a transformer preset" in run_cli("init-teacher", "synthetic-oft", str(tmp_path / "x"), check=2).stderr
     out = tmp_path / "c.zarr"
-    run_cli("build", "--dataset", str(toy_root), "--teacher", str(ckpt), "--out", str(out), "--num-workers", "0", "--quiet",
-            "--shard-rows", "16", "--batch-size", "4")
-    res = json.loads(run_cli("verify", str(out), "--recompute", "--shards", "all", "--teacher", str(ckpt), "--json").stdout)
+    run_cli(
+        "build",
+        "--dataset",
+        str(toy_root),
+        "--teacher",
+        str(ckpt),
+        "--out",
+        str(out),
+        "--num-workers",
+        "0",
+        "--quiet",
+        "--shard-rows",
+        "16",
+        "--batch-size",
+        "4",
+    )
+    res = json.loads(
+        run_cli("verify", str(out), "--recompute", "--shards", "all", "--teacher", str(ckpt), "--json").stdout
+    )
     assert res["ok"] and all(a["differing"] == 0 for a in res["arrays"])
     other = tmp_path / "other"
     run_cli("init-teacher", "tiny-cogact", str(other))
-    assert "is not the teacher of" in run_cli("verify", str(out), "--recompute", "--shards", "1", "--teacher", str(other), check=2).stderr
+    assert (
+        "is not the teacher of"
+        in run_cli("verify", str(out), "--recompute", "--shards", "1", "--teacher", str(other), check=2).stderr
+    )
 
 
 def test_transformer_teacher_builds_the_same_in_any_process(toy_root: Path, tmp_path: Path) -> None:
@@ -110,8 +175,21 @@ def test_transformer_teacher_builds_the_same_in_any_process(toy_root: Path, tmp_
         one = json.loads(run_cli("build", *args, "--out", str(tmp_path / "one.zarr"), "--json").stdout)
     finally:
         torch.set_num_threads(before)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port()), "-m", "cachekit",
-           "build", *args, "--out", str(tmp_path / "ddp.zarr")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        str(free_port()),
+        "-m",
+        "cachekit",
+        "build",
+        *args,
+        "--out",
+        str(tmp_path / "ddp.zarr"),
+    ]
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
                          env={**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"})
     assert res.returncode == 0, res.stderr

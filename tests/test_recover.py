@@ -43,14 +43,21 @@ def world(tmp_path_factory):
         teacher = tmp / f"teacher-{fam}"
         save_teacher(load_teacher(f"tiny-{fam}"), teacher)
         cache = str(tmp / f"{fam}.zarr")
-        build(BuildOptions(dataset=str(data), teacher=str(teacher), out=cache, num_workers=0, shard_rows=16, progress=False),
-              log=lambda s: None)
+        build(
+            BuildOptions(
+                dataset=str(data), teacher=str(teacher), out=cache, num_workers=0, shard_rows=16, progress=False
+            ),
+            log=lambda s: None,
+        )
         student = tmp / f"student-{fam}"
         shutil.copytree(teacher, student)
         out[fam] = (teacher, student, cache)
     # the demo's path: a cache of the random toy-oft preset (6 blocks, prunable)
     toy = str(tmp / "toy-oft.zarr")
-    build(BuildOptions(dataset=str(data), teacher="toy-oft", out=toy, num_workers=0, shard_rows=16, progress=False), log=lambda s: None)
+    build(
+        BuildOptions(dataset=str(data), teacher="toy-oft", out=toy, num_workers=0, shard_rows=16, progress=False),
+        log=lambda s: None,
+    )
     save_teacher(load_teacher("toy-oft"), tmp / "toy-oft")
     out["toy"] = (None, tmp / "toy-oft", toy)
     return out
@@ -84,11 +91,37 @@ def test_diffusion_loss_draws_per_row_as_the_teachers_loss_does():
     x0, cond = torch.randn(3, 16, 7, generator=g), torch.randn(3, 64, generator=g)
     seeds = [11, 12, 13]
     with torch.no_grad():
-        per_row = [float(am.loss(x0[i:i + 1], cond[i:i + 1], generator=torch.Generator().manual_seed(s))) for i, s in enumerate(seeds)]
+        per_row = [
+            float(am.loss(x0[i : i + 1], cond[i : i + 1], generator=torch.Generator().manual_seed(s)))
+            for i, s in enumerate(seeds)
+        ]
         batched = [float(diffusion_loss(am, x0[i:i + 1], cond[i:i + 1], [s])) for i, s in enumerate(seeds)]
         whole = float(diffusion_loss(am, x0, cond, seeds))
     assert batched == per_row
     assert whole == pytest.approx(sum(per_row) / 3, rel=1e-6)
+
+
+@pytest.mark.parametrize("fam", FAMILIES)
+def test_lora_covers_the_backbone_and_for_oft_the_vision_path(fam):
+    """The adapted modules, against a list made here from the policy's Linear layers by where they sit: every
+    decoder projection; for OFT also the towers' attention/MLP and the projector; never a head or the LM head."""
+    from cachekit.recover.lora import apply_lora, set_trainable
+    from cachekit.teachers import load_teacher
+
+    policy = load_teacher(f"tiny-{fam}").build_model("cpu")
+    linears = [n for n, m in policy.named_modules() if isinstance(m, torch.nn.Linear)]
+    want = {n for n in linears if n.startswith("language_model.model.layers.")}
+    if fam == "oft":
+        want |= {n for n in linears if n.startswith("projector.")
+                 or (n.startswith("vision_backbone.") and ".blocks." in n and n.rsplit(".", 2)[-2] in ("attn", "mlp"))}
+    assert any(n.startswith("vision_backbone.") for n in linears)
+    assert any(n.startswith(("action_head.", "action_model.")) for n in linears)
+    peft_model = apply_lora(policy, fam, rank=2, alpha=4, seed=0)
+    got = {n.removeprefix("base_model.model.") for n, m in peft_model.named_modules()
+           if hasattr(m, "lora_A") and len(m.lora_A)}
+    assert got == want
+    trainable = set_trainable(policy, fam, lora=True, head="freeze")
+    assert trainable and all("lora_" in n for n in trainable)
 
 
 # -- the invariant ------------------------------------------------------------------------------------------------
@@ -96,7 +129,8 @@ def test_diffusion_loss_draws_per_row_as_the_teachers_loss_does():
 
 @pytest.mark.parametrize("fam", FAMILIES)
 def test_one_step_from_the_cache_equals_one_step_with_the_teacher_in_the_loop(world, fam):
-    """Same rows, float32, CPU: H_T read from the cache vs computed by the teacher now -> same loss, gradients, weights."""
+    """Same rows, float32, CPU: H_T read from the cache vs computed by the teacher now -> same loss, gradients,
+    weights."""
     from cachekit.dataset import CacheDataset
     from cachekit.loader import CacheLoader
     from cachekit.recover.losses import RecoveryLoss
@@ -106,7 +140,9 @@ def test_one_step_from_the_cache_equals_one_step_with_the_teacher_in_the_loop(wo
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the build's teacher pass runs on one intra-op thread
     try:
-        batch = next(iter(CacheLoader(CacheDataset(cache, arrays=["inputs/", "targets/", "teacher/hidden"]), 4, seed=3)))
+        batch = next(
+            iter(CacheLoader(CacheDataset(cache, arrays=["inputs/", "targets/", "teacher/hidden"]), 4, seed=3))
+        )
         in_loop = {k: v for k, v in batch.items() if k != "teacher/hidden"}
         in_loop["teacher/hidden"] = load_teacher(str(teacher_dir)).forward(in_loop)["teacher/hidden"]
         results = []
@@ -140,7 +176,8 @@ def test_one_step_from_the_cache_equals_one_step_with_the_teacher_in_the_loop(wo
 
 @pytest.mark.parametrize("fam", FAMILIES)
 def test_resume_continues_bitwise(world, fam, tmp_path):
-    """4 steps in one go == 2 steps, then --resume to 4 (new loader, new model, restored state): same log terms, same bytes."""
+    """4 steps in one go == 2 steps, then --resume to 4 (new loader, new model, restored state): same log terms, same
+    bytes."""
     _, student, cache = world[fam]
     base = ("--cache", cache, "--student", str(student), "--objective", "sft+kd", "--ramp-steps", "3", *FAST)
     recover_cli(*base, "--steps", "4", "--save-every", "2", "--out", str(tmp_path / "a"))
@@ -148,18 +185,41 @@ def test_resume_continues_bitwise(world, fam, tmp_path):
     recover_cli(*base, "--steps", "4", "--resume", "--out", str(tmp_path / "b"))
     a, b = log_terms(tmp_path / "a"), log_terms(tmp_path / "b")
     assert [t[0] for t in a] == [1, 2, 3, 4] and a == b
-    assert [t[4] for t in a] == [0.0, 1.0 * (3 if fam == "oft" else 2) / 3, 2.0 * (3 if fam == "oft" else 2) / 3, 3 if fam == "oft" else 2]
+    assert [t[4] for t in a] == [
+        0.0,
+        1.0 * (3 if fam == "oft" else 2) / 3,
+        2.0 * (3 if fam == "oft" else 2) / 3,
+        3 if fam == "oft" else 2,
+    ]
     for f in ("model.safetensors", "adapter_model.safetensors"):
         assert (tmp_path / "a" / "final" / f).read_bytes() == (tmp_path / "b" / "final" / f).read_bytes(), f
     assert len(list((tmp_path / "a" / "checkpoints").iterdir())) == 1
     from cachekit.teachers import load_teacher
 
-    before, after = load_teacher(str(student)).model.state_dict(), load_teacher(str(tmp_path / "a" / "final")).model.state_dict()
+    before, after = (
+        load_teacher(str(student)).model.state_dict(),
+        load_teacher(str(tmp_path / "a" / "final")).model.state_dict(),
+    )
     head = [k for k in before if k.startswith("action_head" if fam == "oft" else "action_model")]
-    assert head and all(torch.equal(before[k], after[k]) == (fam == "cogact") for k in head)  # OFT trains its head, CogACT freezes it
+    # OFT trains its head, CogACT freezes it
+    assert head and all(torch.equal(before[k], after[k]) == (fam == "cogact") for k in head)
     # an unmerged final cannot be a student again (its adapter would be stacked under new ones)
-    _one_line_exit_2(recover_cli("--cache", cache, "--student", str(tmp_path / "a" / "final"), "--objective", "sft", "--steps", "1",
-                                 "--out", str(tmp_path / "c"), check=None), "unmerged LoRA adapter")
+    _one_line_exit_2(
+        recover_cli(
+            "--cache",
+            cache,
+            "--student",
+            str(tmp_path / "a" / "final"),
+            "--objective",
+            "sft",
+            "--steps",
+            "1",
+            "--out",
+            str(tmp_path / "c"),
+            check=None,
+        ),
+        "unmerged LoRA adapter",
+    )
 
 
 def test_sft_full_finetune_never_opens_the_teacher_and_writes_a_loadable_student(world, tmp_path):
@@ -179,8 +239,23 @@ def test_sft_full_finetune_never_opens_the_teacher_and_writes_a_loadable_student
     teacher.rename(hidden)
     sys.addaudithook(audit)
     try:
-        res = json.loads(recover_cli("--cache", cache, "--student", str(student), "--objective", "sft", "--full-finetune",
-                                     "--steps", "3", "--out", str(tmp_path / "run"), "--json", *FAST).stdout)
+        res = json.loads(
+            recover_cli(
+                "--cache",
+                cache,
+                "--student",
+                str(student),
+                "--objective",
+                "sft",
+                "--full-finetune",
+                "--steps",
+                "3",
+                "--out",
+                str(tmp_path / "run"),
+                "--json",
+                *FAST,
+            ).stdout
+        )
     finally:
         hidden.rename(teacher)
         opened_copy, opened[:] = list(opened), []
@@ -193,7 +268,9 @@ def test_sft_full_finetune_never_opens_the_teacher_and_writes_a_loadable_student
     assert not (final / "adapter_config.json").exists()
     before, after = load_teacher(str(student)).model.state_dict(), load_teacher(str(final)).model.state_dict()
     changed = [k for k in before if not torch.equal(before[k], after[k])]
-    assert any(k.startswith("language_model.model.layers") for k in changed) and any(k.startswith("action_head") for k in changed)
+    assert any(k.startswith("language_model.model.layers") for k in changed) and any(
+        k.startswith("action_head") for k in changed
+    )
     assert all(torch.equal(before[k], after[k]) for k in before if "lm_head" in k)
     assert [r["step"] for r in map(json.loads, (tmp_path / "run" / "log.jsonl").read_text().splitlines())] == [1, 2, 3]
 
@@ -238,7 +315,9 @@ def test_eval_compares_model_and_teacher_on_the_same_rows(world, fam):
         return np.where(mask.astype(bool), (a + 1) / 2 * (hi - lo) + lo, a)
 
     keep = ~got["targets/action_is_pad"]
-    err = np.abs(units(got["teacher/actions"].astype(np.float64)) - units(got["targets/actions"].astype(np.float64)))[keep]
+    err = np.abs(units(got["teacher/actions"].astype(np.float64)) - units(got["targets/actions"].astype(np.float64)))[
+        keep
+    ]
     assert rep["rows"] == r.rows
     assert rep["teacher_vs_targets"]["action_l1"] == pytest.approx(err.mean(), rel=1e-5)
     assert rep["teacher_vs_targets"]["per_dim_l1"] == pytest.approx(err.mean(0).tolist(), rel=1e-5, abs=1e-12)
@@ -264,34 +343,125 @@ def test_bad_input_is_one_line_exit_2(world, tmp_path):
     _, student, cache = world["oft"]
     _, cog_student, cog_cache = world["cogact"]
     base = ("--student", str(student), "--steps", "2", "--out", str(tmp_path / "r"), *FAST)
-    _one_line_exit_2(recover_cli("--cache", cache, *base, "--objective", "kd", check=None), "cannot compute objective 'kd'", "sft, sft+kd")
-    _one_line_exit_2(recover_cli("--cache", cache, "--student", "synthetic-oft", "--objective", "sft", "--steps", "2", "--out",
-                                 str(tmp_path / "r"), check=None), "cannot compute objective 'sft'")
-    _one_line_exit_2(recover_cli("--cache", cache, *base, "--objective", "sft+kd", "--lambda", "-1", check=None), "--lambda must be >= 0")
-    _one_line_exit_2(recover_cli("--cache", cache, "--student", str(student), "--steps", "0", "--out", str(tmp_path / "r"),
-                                 "--objective", "sft", check=None), "--steps must be > 0")
-    _one_line_exit_2(recover_cli("--cache", cog_cache, *base, "--objective", "sft", check=None), "'cogact' teacher", "the cache has no inputs/proprio")
+    _one_line_exit_2(
+        recover_cli("--cache", cache, *base, "--objective", "kd", check=None),
+        "cannot compute objective 'kd'",
+        "sft, sft+kd",
+    )
+    _one_line_exit_2(
+        recover_cli(
+            "--cache",
+            cache,
+            "--student",
+            "synthetic-oft",
+            "--objective",
+            "sft",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path / "r"),
+            check=None,
+        ),
+        "cannot compute objective 'sft'",
+    )
+    _one_line_exit_2(
+        recover_cli("--cache", cache, *base, "--objective", "sft+kd", "--lambda", "-1", check=None),
+        "--lambda must be >= 0",
+    )
+    _one_line_exit_2(
+        recover_cli(
+            "--cache",
+            cache,
+            "--student",
+            str(student),
+            "--steps",
+            "0",
+            "--out",
+            str(tmp_path / "r"),
+            "--objective",
+            "sft",
+            check=None,
+        ),
+        "--steps must be > 0",
+    )
+    _one_line_exit_2(
+        recover_cli("--cache", cog_cache, *base, "--objective", "sft", check=None),
+        "'cogact' teacher",
+        "the cache has no inputs/proprio",
+    )
     # a student pruned from another teacher (toy-oft, same family and inputs) than the cache's (tiny-oft)
     other = tmp_path / "other-student"
-    run_cli("prune", "--teacher", str(world["toy"][1]), "--ratio", "0.5", "--criterion", "magnitude", "--out", str(other), "--quiet")
+    run_cli(
+        "prune",
+        "--teacher",
+        str(world["toy"][1]),
+        "--ratio",
+        "0.5",
+        "--criterion",
+        "magnitude",
+        "--out",
+        str(other),
+        "--quiet",
+    )
     toy_digest = json.loads((other / "pruning.json").read_text())["teacher"]["weights_digest"]
-    _one_line_exit_2(recover_cli("--cache", cache, "--student", str(other), "--objective", "sft", "--steps", "2", "--out",
-                                 str(tmp_path / "r"), check=None), toy_digest, "comes from teacher weights")
+    _one_line_exit_2(
+        recover_cli(
+            "--cache",
+            cache,
+            "--student",
+            str(other),
+            "--objective",
+            "sft",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path / "r"),
+            check=None,
+        ),
+        toy_digest,
+        "comes from teacher weights",
+    )
     # sft+kd on a cache without teacher states: the same rows and provenance, teacher/* left out
     src = CacheReader(cache)
     keep = [a for a in src.manifest.arrays if not a.name.startswith("teacher/")]
     bare = str(tmp_path / "bare.zarr")
-    with CacheWriter.create(bare, arrays=keep, rows=src.rows, shard_rows=src.manifest.shard_rows, provenance=src.manifest.provenance) as w:
+    with CacheWriter.create(
+        bare, arrays=keep, rows=src.rows, shard_rows=src.manifest.shard_rows, provenance=src.manifest.provenance
+    ) as w:
         for s in w.pending_shards():
             a, b = w.shard_range(s)
-            w.submit_shard(s, src.read_rows(a, b, [k.name for k in keep]), source_digest=src.manifest.shards[s].source_digest)
+            w.submit_shard(
+                s, src.read_rows(a, b, [k.name for k in keep]), source_digest=src.manifest.shards[s].source_digest
+            )
         w.finish()
     _one_line_exit_2(recover_cli("--cache", bare, *base, "--objective", "sft+kd", check=None), "has no teacher/hidden")
     recover_cli("--cache", bare, *base, "--objective", "sft", "--steps", "1")  # SFT needs no teacher states
     # a resume from another config names every differing field
-    _one_line_exit_2(recover_cli("--cache", bare, "--student", str(student), "--objective", "sft", "--steps", "2", "--out",
-                                 str(tmp_path / "r"), "--resume", "--lr", "1e-3", "--batch-size", "2", "--quiet", check=None),
-                     "3 field(s)", "lr: 0.0005 -> 0.001", "batch_size: 4 -> 2", "lora_rank: 4 -> 32")
+    _one_line_exit_2(
+        recover_cli(
+            "--cache",
+            bare,
+            "--student",
+            str(student),
+            "--objective",
+            "sft",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path / "r"),
+            "--resume",
+            "--lr",
+            "1e-3",
+            "--batch-size",
+            "2",
+            "--quiet",
+            check=None,
+        ),
+        "3 field(s)",
+        "lr: 0.0005 -> 0.001",
+        "batch_size: 4 -> 2",
+        "lora_rank: 4 -> 32",
+    )
     _one_line_exit_2(recover_cli("--cache", bare, *base, "--objective", "sft", check=None), "pass --resume")
     # --cache may move on resume, but only to the same cache: the loader's saved position names the fingerprint
     _one_line_exit_2(recover_cli("--cache", cache, *base, "--objective", "sft", "--resume", check=None), "fingerprint")
@@ -301,7 +471,8 @@ def test_bad_input_is_one_line_exit_2(world, tmp_path):
 
 
 def test_torchrun_two_ranks_average_their_own_partitions(world, tmp_path):
-    """2 ranks (gloo): the first step's logged loss is the mean of each rank's loss on its own partition's first batch."""
+    """2 ranks (gloo): the first step's logged loss is the mean of each rank's loss on its own partition's first
+    batch."""
     from cachekit.dataset import CacheDataset
     from cachekit.recover.losses import RecoveryLoss
     from cachekit.sampler import CacheSampler
@@ -344,12 +515,40 @@ def test_toy_teacher_trained_then_pruned_student_recovered_and_evaluated(world, 
                 "--out", str(tmp_path / "teach"), *FAST)
     losses = [r["loss"] for r in map(json.loads, (tmp_path / "teach" / "log.jsonl").read_text().splitlines())]
     assert len(losses) == 3 and all(np.isfinite(losses))
-    run_cli("prune", "--teacher", str(toy), "--ratio", "0.5", "--criterion", "magnitude", "--out", str(tmp_path / "pruned"), "--quiet")
+    run_cli(
+        "prune",
+        "--teacher",
+        str(toy),
+        "--ratio",
+        "0.5",
+        "--criterion",
+        "magnitude",
+        "--out",
+        str(tmp_path / "pruned"),
+        "--quiet",
+    )
     assert teacher_digest_of(tmp_path / "pruned") == CacheReader(cache).manifest.provenance.teacher.weights_digest
-    res = json.loads(recover_cli("--cache", cache, "--student", str(tmp_path / "pruned"), "--objective", "sft+kd", "--steps", "2",
-                                 "--out", str(tmp_path / "rec"), "--merge", "--json", *FAST).stdout)
+    res = json.loads(
+        recover_cli(
+            "--cache",
+            cache,
+            "--student",
+            str(tmp_path / "pruned"),
+            "--objective",
+            "sft+kd",
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path / "rec"),
+            "--merge",
+            "--json",
+            *FAST,
+        ).stdout
+    )
     final = Path(res["final"])
-    assert json.loads((final / "pruning.json").read_text()) == json.loads((tmp_path / "pruned" / "pruning.json").read_text())
+    assert json.loads((final / "pruning.json").read_text()) == json.loads(
+        (tmp_path / "pruned" / "pruning.json").read_text()
+    )
     rec = json.loads((final / "recovery.json").read_text())
     assert rec["pruning"]["nominal_ratio"] == 0.5 and rec["steps"] == 2 and rec["lora"]["merged"] is True
     layers = load_teacher(str(final)).config.llm.layers

@@ -39,10 +39,11 @@ from cachekit.diskcache import DiskCache
 from cachekit.errors import CacheNotFoundError, ChecksumError, ConfigError, IncompleteCacheError, RemoteError
 from cachekit.reader import CacheReader
 from cachekit.remote import RemoteOptions, RemoteStore, _Buffers, _range_header, _slice
-from cachekit.server import ServerConfig, create_app
+from cachekit.server import ServerConfig
 from cachekit.store import open_store, shard_key
 
 from ._factories import BF16, CODECS, create_writer, live_server, random_arrays, shard_data, source_digest, write_cache
+from .conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 SHARD = 16
@@ -90,11 +91,6 @@ def base(root) -> Iterator[str]:
 def store_url(base: str, name: str = "a.zarr") -> str:
     return f"{base}/v1/caches/{name}/objects/"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def spawn_server(root: Path, port: int) -> subprocess.Popen[bytes]:
@@ -246,9 +242,13 @@ def test_bearer_token_from_env_file_or_options(root, tmp_path, monkeypatch):
             CacheReader(url)
         with pytest.raises(RemoteError, match="HTTP 401.*refused"):
             CacheReader(url, storage_options={"token": "wrong"})
-        for opts, env in (({"token": TOKEN}, {}), ({"token_file": str(token_file)}, {}), ({}, {"CACHEKIT_TOKEN": TOKEN}),
-                          ({}, {"CACHEKIT_TOKEN_FILE": str(token_file)}),
-                          ({"headers": {"Authorization": f"Bearer {TOKEN}"}}, {})):
+        for opts, env in (
+            ({"token": TOKEN}, {}),
+            ({"token_file": str(token_file)}, {}),
+            ({}, {"CACHEKIT_TOKEN": TOKEN}),
+            ({}, {"CACHEKIT_TOKEN_FILE": str(token_file)}),
+            ({"headers": {"Authorization": f"Bearer {TOKEN}"}}, {}),
+        ):
             with monkeypatch.context() as m:
                 for k, v in env.items():
                     m.setenv(k, v)
@@ -256,7 +256,9 @@ def test_bearer_token_from_env_file_or_options(root, tmp_path, monkeypatch):
 
 
 def test_options_are_parsed_and_checked_all_at_once(tmp_path):
-    o = RemoteOptions.parse({"retries": 7, "cache_bytes": "2G"}, {"CACHEKIT_CACHE_DIR": str(tmp_path), "CACHEKIT_TOKEN": "t"})
+    o = RemoteOptions.parse(
+        {"retries": 7, "cache_bytes": "2G"}, {"CACHEKIT_CACHE_DIR": str(tmp_path), "CACHEKIT_TOKEN": "t"}
+    )
     assert o.retries == 7 and o.cache_bytes == 2 << 30 and o.cache_dir == tmp_path and o.token == "t"
     assert RemoteOptions.parse({}, {"CACHEKIT_CACHE_BYTES": "512M"}).cache_bytes == 512 << 20
     with pytest.raises(ConfigError) as e:
@@ -304,7 +306,7 @@ class _Faulty(http.server.BaseHTTPRequestHandler):
     def log_message(self, *args: object) -> None:
         pass
 
-    def do_GET(self) -> None:  # noqa: N802
+    def do_GET(self) -> None:
         key = self.path.split("/objects/", 1)[1]
         fault = self.faults.get(key, []).pop(0) if self.faults.get(key) else None
         if fault == "reset":
@@ -362,7 +364,9 @@ def test_retries_on_5xx_truncated_bodies_and_resets(root):
         # read_shard prefetches; a failed prefetch is forgotten and the read tries again: 2 + 2 tries
         faults[hidden[1]] = ["503", "truncate", "503", "503"]
         impatient = CacheReader(url, storage_options={"retries": 2, "backoff": 0.01})
-        with pytest.raises(RemoteError, match=r"teacher/hidden/c/1/0/0 \(array teacher/hidden, shard 1\): 2 attempts failed"):
+        with pytest.raises(
+            RemoteError, match=r"teacher/hidden/c/1/0/0 \(array teacher/hidden, shard 1\): 2 attempts failed"
+        ):
             impatient.read_shard(1)
 
 
@@ -418,7 +422,9 @@ def test_server_killed_and_restarted_mid_epoch(root):
     proc = spawn_server(root[0], port)
     patient = {"retries": 60, "backoff": 0.05, "backoff_max": 0.5}
     try:
-        ld = CacheLoader(CacheDataset(store_url(f"http://127.0.0.1:{port}"), storage_options=patient), 8, seed=4, num_workers=2)
+        ld = CacheLoader(
+            CacheDataset(store_url(f"http://127.0.0.1:{port}"), storage_options=patient), 8, seed=4, num_workers=2
+        )
         ld.set_epoch(2)
         got, it = [], iter(ld)
         for _ in range(4):
@@ -428,8 +434,11 @@ def test_server_killed_and_restarted_mid_epoch(root):
         proc = spawn_server(root[0], port)
         got += list(it)
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
-            served = sum(float(line.rsplit(" ", 1)[1]) for line in r.read().decode().splitlines()
-                         if line.startswith("cachekit_http_requests_total{endpoint=\"/v1/caches/{name}/objects/{key}\""))
+            served = sum(
+                float(line.rsplit(" ", 1)[1])
+                for line in r.read().decode().splitlines()
+                if line.startswith("cachekit_http_requests_total{endpoint=\"/v1/caches/{name}/objects/{key}\"")
+            )
         assert served > 0, "the rest of the epoch came from the restarted server"
     finally:
         stop(proc)
@@ -564,8 +573,20 @@ def test_ddp_two_ranks_two_workers_over_http(root, base, tmp_path):
     path, data = str(root[0] / "a.zarr"), root[1]["a.zarr"]
     out = tmp_path / "out.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore::DeprecationWarning"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
-           "--master-port", str(free_port()), str(Path(__file__).with_name("_ddp_remote_worker.py")), str(out), store_url(base)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-addr",
+        "127.0.0.1",
+        "--master-port",
+        str(free_port()),
+        str(Path(__file__).with_name("_ddp_remote_worker.py")),
+        str(out),
+        store_url(base),
+    ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, f"torchrun failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     result = json.loads(out.read_text())

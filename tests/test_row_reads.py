@@ -132,3 +132,32 @@ def test_damaged_row_is_named_in_the_order_asked(tmp_path: Path, rows: list[int]
     assert (e.value.array, e.value.shard, e.value.row) == ("inputs/image", 1, first_bad)
     ok = CacheReader(location).read_indices([31, 16, 17], ["inputs/image"])["inputs/image"]
     assert np.array_equal(ok, data["inputs/image"][[31, 16, 17]])  # the undamaged rows still read
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3], ids=lambda t: f"{t}-threads")
+def test_views_and_threaded_verification_match_the_one_thread_copy(tmp_path: Path, monkeypatch, threads: int) -> None:
+    """read_rows(views=True) inside a shard equals the copy; the verification threads (forced on for these
+    small shards) raise the same first bad row as one thread, for read_shard, read_rows and views."""
+    import cachekit.reader as reader
+
+    monkeypatch.setattr(reader, "VERIFY_THREADS", threads)
+    monkeypatch.setattr(reader, "_PARALLEL_VERIFY_BYTES", 0)
+    data = make_data(np.random.default_rng(7))
+    path = tmp_path / "c.zarr"
+    write_cache(path, data, shard_rows=S, chunk_rows=CHUNKS)
+    r = CacheReader(str(path))
+    for start, stop in ((16, 32), (18, 27), (0, 1), (48, 50), (13, 40)):  # the last spans shards: copied
+        got = r.read_rows(start, stop, views=True)
+        for name, want in data.items():
+            assert np.array_equal(as_bytes(got[name]), as_bytes(want[start:stop])), (name, start, stop)
+    assert np.array_equal(as_bytes(r.read_shard(1)["teacher/hidden"]), as_bytes(data["teacher/hidden"][16:32]))
+    damage_rows(path, "teacher/hidden", [21, 29])
+    damage_rows(path, "inputs/image", [18])
+    for read in (lambda x: x.read_shard(1), lambda x: x.read_rows(16, 32), lambda x: x.read_rows(16, 32, views=True),
+                 lambda x: x.read_rows(20, 32, views=True)):
+        with pytest.raises(ChecksumError) as e:
+            read(CacheReader(str(path)))
+        assert (e.value.array, e.value.shard, e.value.row) == ("teacher/hidden", 1, 21)  # first array, then first row
+    with pytest.raises(ChecksumError) as e:
+        CacheReader(str(path)).read_rows(16, 20, ["inputs/image", "teacher/hidden"], views=True)
+    assert (e.value.array, e.value.row) == ("inputs/image", 18)

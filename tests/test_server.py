@@ -22,7 +22,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -40,7 +39,16 @@ from cachekit.server import ServerConfig, create_app
 from cachekit.server.metrics import MULTIPROC_ENV, Metrics
 from cachekit.server.ranges import ByteRange, Unsatisfiable, parse_range, satisfiable_ranges
 
-from ._factories import BF16, as_bytes, create_writer, live_server, random_arrays, shard_data, source_digest, write_cache
+from ._factories import (
+    BF16,
+    as_bytes,
+    create_writer,
+    live_server,
+    random_arrays,
+    shard_data,
+    source_digest,
+    write_cache,
+)
 from .conftest import REPO, run_cli
 
 TOKEN = "s3cr3t-Token_value"
@@ -75,7 +83,9 @@ def build_root(base: Path) -> Path:
     (root / "tampered.zarr" / "zarr.json").write_text(json.dumps(doc))
     # Not caches: a plain Zarr group, a folder of notes, a file at the root, a link to a cache outside.
     (root / "plain.zarr").mkdir()
-    (root / "plain.zarr" / "zarr.json").write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}}))
+    (root / "plain.zarr" / "zarr.json").write_text(
+        json.dumps({"zarr_format": 3, "node_type": "group", "attributes": {}})
+    )
     (root / "notes").mkdir()
     (root / "notes" / "readme.txt").write_text("hello")
     (root / "secret.txt").write_text("root secret\n")
@@ -111,10 +121,17 @@ def client(url: str) -> Iterator[httpx.Client]:
         yield c
 
 
-def raw_request(base: str, target: str, method: str = "GET", headers: dict[str, str] | None = None) -> tuple[int, dict[str, str], bytes]:
+def raw_request(
+    base: str, target: str, method: str = "GET", headers: dict[str, str] | None = None
+) -> tuple[int, dict[str, str], bytes]:
     """Send ``target`` byte for byte (no client-side normalisation) and read the whole response."""
     host, port = base.removeprefix("http://").split(":")
-    lines = [f"{method} {target} HTTP/1.1", f"Host: {host}", "Connection: close", *(f"{k}: {v}" for k, v in (headers or {}).items())]
+    lines = [
+        f"{method} {target} HTTP/1.1",
+        f"Host: {host}",
+        "Connection: close",
+        *(f"{k}: {v}" for k, v in (headers or {}).items()),
+    ]
     with socket.create_connection((host, int(port)), timeout=30) as s:
         s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
         buf = b""
@@ -126,7 +143,9 @@ def raw_request(base: str, target: str, method: str = "GET", headers: dict[str, 
     return int(status_line.split()[1]), hdrs, body
 
 
-def assert_error(resp: httpx.Response | tuple[int, dict[str, str], bytes], status: int, code: str | None = None) -> None:
+def assert_error(
+    resp: httpx.Response | tuple[int, dict[str, str], bytes], status: int, code: str | None = None
+) -> None:
     """The response has ``status`` and the stable JSON error body (no traceback)."""
     if isinstance(resp, tuple):
         got_status, headers, body = resp
@@ -248,15 +267,21 @@ def test_object_larger_than_a_read_block(client: httpx.Client, tmp_path: Path) -
     with live_server(ServerConfig(root=root, port=0, chunk_bytes=256 * 1024)) as base:
         r = httpx.get(f"{base}/v1/caches/big.zarr/objects/teacher/hidden/c/0/0/0", timeout=30)
         assert r.status_code == 200 and hashlib.sha256(r.content).digest() == hashlib.sha256(want).digest()
-        part = httpx.get(f"{base}/v1/caches/big.zarr/objects/teacher/hidden/c/0/0/0", headers={"Range": "bytes=100000-1999999"})
+        part = httpx.get(
+            f"{base}/v1/caches/big.zarr/objects/teacher/hidden/c/0/0/0", headers={"Range": "bytes=100000-1999999"}
+        )
         assert part.status_code == 206 and part.content == want[100000:2000000]
 
 
 def _big_cache(root: Path, seed: int) -> tuple[str, Path]:
     """One cache with 29 MB hidden-state objects; returns an object's key and path."""
     rng = np.random.default_rng(seed)
-    write_cache(root / "big.zarr", {"teacher/hidden": rng.standard_normal((64, 56, 4096)).astype(np.float32).astype(BF16)},
-                shard_rows=64, chunk_rows=16)
+    write_cache(
+        root / "big.zarr",
+        {"teacher/hidden": rng.standard_normal((64, 56, 4096)).astype(np.float32).astype(BF16)},
+        shard_rows=64,
+        chunk_rows=16,
+    )
     key = "teacher/hidden/c/0/0/0"
     return key, root / "big.zarr" / key
 
@@ -414,7 +439,12 @@ def test_etag_if_none_match_and_if_range(client: httpx.Client, served_root: Path
     assert client.get(f"{OBJ}/{key}", headers={"Range": "bytes=0-3", "If-Range": etag}).status_code == 206
     full = client.get(f"{OBJ}/{key}", headers={"Range": "bytes=0-3", "If-Range": '"stale"'})
     assert full.status_code == 200 and full.content == first.content  # validator changed: whole object
-    assert client.get(f"{OBJ}/{key}", headers={"Range": "bytes=0-3", "If-Range": "Tue, 01 Jan 2030 00:00:00 GMT"}).status_code == 200
+    assert (
+        client.get(
+            f"{OBJ}/{key}", headers={"Range": "bytes=0-3", "If-Range": "Tue, 01 Jan 2030 00:00:00 GMT"}
+        ).status_code
+        == 200
+    )
     head = client.head(f"{OBJ}/{key}", headers={"Range": "bytes=0-3"})
     assert head.status_code == 206 and head.headers["content-length"] == "4" and head.content == b""
 
@@ -510,11 +540,21 @@ def test_write_methods_are_405(client: httpx.Client, method: str, path: str, ser
 def test_bearer_token(served_root: Path, tmp_path: Path) -> None:
     token_file = tmp_path / "token"
     token_file.write_text(f"  {TOKEN}\n")
-    with live_server(ServerConfig(root=served_root, port=0, token_file=token_file)) as base, httpx.Client(base_url=base) as c:
+    with (
+        live_server(ServerConfig(root=served_root, port=0, token_file=token_file)) as base,
+        httpx.Client(base_url=base) as c,
+    ):
         missing = c.get("/v1/caches")
         assert_error(missing, 401, "unauthorized")
         assert missing.headers["www-authenticate"].startswith("Bearer")
-        for value in (f"Bearer {TOKEN}x", f"Bearer {TOKEN[:-1]}", "Bearer", f"Basic {TOKEN}", TOKEN, f"Bearer {TOKEN.lower()}"):
+        for value in (
+            f"Bearer {TOKEN}x",
+            f"Bearer {TOKEN[:-1]}",
+            "Bearer",
+            f"Basic {TOKEN}",
+            TOKEN,
+            f"Bearer {TOKEN.lower()}",
+        ):
             r = c.get(f"{OBJ}/zarr.json", headers={"Authorization": value})
             assert_error(r, 401, "unauthorized")
             assert r.headers["www-authenticate"].startswith("Bearer")
@@ -541,7 +581,7 @@ def test_bad_token_file_is_a_config_error(served_root: Path, tmp_path: Path) -> 
         with pytest.raises(ConfigError):
             create_app(ServerConfig(root=served_root, token_file=f))
     with pytest.raises(ConfigError) as e:
-        ServerConfig(root=tmp_path / "nope", workers=0, port=70000, token_file=empty).validate()
+        ServerConfig(root=tmp_path / "nope", workers=0, port=70000, token_file=empty)
     assert len(e.value.problems) == 4  # every problem at once
 
 
@@ -576,8 +616,8 @@ def test_client_disconnect_stops_the_response(tmp_path: Path) -> None:
     """A client that hangs up mid-object: the server stops reading and closes the file."""
     rng = np.random.default_rng(5)
     root = tmp_path / "r"
-    write_cache(root / "big.zarr", {"teacher/hidden": rng.standard_normal((64, 56, 4096)).astype(np.float32).astype(BF16)},
-                shard_rows=64, chunk_rows=16)
+    hidden = rng.standard_normal((64, 56, 4096)).astype(np.float32).astype(BF16)
+    write_cache(root / "big.zarr", {"teacher/hidden": hidden}, shard_rows=64, chunk_rows=16)
     key = "teacher/hidden/c/0/0/0"
     size = (root / "big.zarr" / key).stat().st_size
 
@@ -681,7 +721,9 @@ def test_metrics_of_two_apps_are_separate(tmp_path: Path) -> None:
     a, b = create_app(ServerConfig(root=tmp_path)), create_app(ServerConfig(root=tmp_path))
     a.state.metrics.started("/x")
     a.state.metrics.observe("/x", "GET", 200, 7, 0.01)
-    assert 'cachekit_http_requests_total{endpoint="/x",method="GET",status="200"} 1.0' in a.state.metrics.render().decode()
+    assert (
+        'cachekit_http_requests_total{endpoint="/x",method="GET",status="200"} 1.0' in a.state.metrics.render().decode()
+    )
     assert b"/x" not in b.state.metrics.render()
 
 
@@ -709,8 +751,10 @@ def test_tensorstore_over_http(url: str, served_root: Path) -> None:
 
     local = _local(served_root)
     for name, want in local.items():
-        arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "http", "base_url": f"{url}{OBJ}/", "path": f"{name}/"}},
-                      read=True).result()
+        arr = ts.open(
+            {"driver": "zarr3", "kvstore": {"driver": "http", "base_url": f"{url}{OBJ}/", "path": f"{name}/"}},
+            read=True,
+        ).result()
         got = arr.read().result()
         assert np.array_equal(as_bytes(got), as_bytes(want)), name
         assert np.array_equal(as_bytes(arr[5:41].read().result()), as_bytes(want[5:41]))
@@ -736,8 +780,18 @@ def test_zarr_and_tensorstore_with_token(served_root: Path, tmp_path: Path) -> N
         z = zarr.open_array(store, path="teacher/hidden", mode="r",
                             storage_options={"headers": {"Authorization": f"Bearer {TOKEN}"}})
         assert np.array_equal(as_bytes(z[:]), as_bytes(want))
-        arr = ts.open({"driver": "zarr3", "kvstore": {"driver": "http", "base_url": store, "path": "teacher/hidden/",
-                                                      "headers": [f"Authorization: Bearer {TOKEN}"]}}, read=True).result()
+        arr = ts.open(
+            {
+                "driver": "zarr3",
+                "kvstore": {
+                    "driver": "http",
+                    "base_url": store,
+                    "path": "teacher/hidden/",
+                    "headers": [f"Authorization: Bearer {TOKEN}"],
+                },
+            },
+            read=True,
+        ).result()
         assert np.array_equal(as_bytes(arr.read().result()), as_bytes(want))
         reader = CacheReader(store, storage_options={"headers": {"Authorization": f"Bearer {TOKEN}"}})
         assert np.array_equal(as_bytes(reader.read_rows(0, 100, ["teacher/hidden"])["teacher/hidden"]), as_bytes(want))
@@ -795,7 +849,7 @@ def test_ranges_cover_exactly_the_requested_bytes(size: int, specs: list[tuple[i
     covered = [i for r in ranges for i in range(r.start, r.stop)]
     assert covered == sorted(wanted)  # exactly the bytes asked for, in order, each once
     assert all(0 <= r.start < r.stop <= size for r in ranges)
-    assert all(x.stop < y.start for x, y in zip(ranges, ranges[1:]))  # merged: never touching
+    assert all(x.stop < y.start for x, y in zip(ranges, ranges[1:], strict=False))  # merged: never touching
 
 
 def test_range_numerals_are_ascii_and_bounded() -> None:
@@ -818,7 +872,9 @@ def test_config_round_trips_through_environment(tmp_path: Path) -> None:
     token.write_text("x")
     cfg = ServerConfig(root=tmp_path, host="127.0.0.2", port=1234, token_file=token, workers=3, chunk_bytes=1 << 20,
                        rescan_seconds=0.5, access_log=True)
-    assert ServerConfig.from_env(cfg.to_env()) == ServerConfig(**{**cfg.__dict__, "root": tmp_path.resolve(), "token_file": token.resolve()})
+    assert ServerConfig.from_env(cfg.to_env()) == ServerConfig(
+        **{**cfg.__dict__, "root": tmp_path.resolve(), "token_file": token.resolve()}
+    )
     assert TOKEN not in json.dumps(cfg.to_env())  # the token itself never travels in the environment
 
 
@@ -832,7 +888,16 @@ def test_cli_refuses_a_bad_root(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_cli_refuses_a_missing_metrics_directory(tmp_path: Path, workers: str) -> None:
-    proc = run_cli("serve", str(tmp_path), "--port", "0", "--workers", workers, env={MULTIPROC_ENV: str(tmp_path / "nope")}, check=2)
+    proc = run_cli(
+        "serve",
+        str(tmp_path),
+        "--port",
+        "0",
+        "--workers",
+        workers,
+        env={MULTIPROC_ENV: str(tmp_path / "nope")},
+        check=2,
+    )
     assert f"{MULTIPROC_ENV}=" in proc.stderr and "is not a directory" in proc.stderr
 
 
@@ -843,13 +908,21 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def _serve_cli(root: Path, *args: str, env: dict[str, str] | None = None) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+def _serve_cli(
+    root: Path, *args: str, env: dict[str, str] | None = None
+) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
     """``cachekit serve ROOT --workers 2 ARGS`` in a fresh interpreter, as a user runs it; yields the
     supervisor and the base URL once it answers. Stopped as a user stops it, SIGTERM to the supervisor
     (which stops its workers and cleans up); killed only if it is not gone 20 s later."""
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", "2", *args],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", "2", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 90
@@ -874,8 +947,11 @@ def _serve_cli(root: Path, *args: str, env: dict[str, str] | None = None) -> Ite
 
 def _workers(proc: subprocess.Popen[bytes]) -> list[psutil.Process]:
     """The supervisor's two uvicorn workers (not multiprocessing's resource tracker)."""
-    workers = [p for p in psutil.Process(proc.pid).children(recursive=True) if "multiprocessing" not in " ".join(p.cmdline())
-               or "spawn_main" in " ".join(p.cmdline())]
+    workers = [
+        p
+        for p in psutil.Process(proc.pid).children(recursive=True)
+        if "multiprocessing" not in " ".join(p.cmdline()) or "spawn_main" in " ".join(p.cmdline())
+    ]
     workers = [p for p in workers if "resource_tracker" not in " ".join(p.cmdline())]
     assert len(workers) == 2, [p.cmdline() for p in workers]
     return workers
@@ -939,8 +1015,16 @@ def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
                                 for chunk in r.iter_bytes():
                                     h.update(chunk)
                                     n += len(chunk)
-                                ok = r.status_code == status and n == len(expect) and h.hexdigest() == xxhash.xxh3_128_hexdigest(expect)
-                                if status == 200 and r.headers.get("x-cachekit-digest") != f"xxh3-128={xxhash.xxh3_128_hexdigest(want)}":
+                                ok = (
+                                    r.status_code == status
+                                    and n == len(expect)
+                                    and h.hexdigest() == xxhash.xxh3_128_hexdigest(expect)
+                                )
+                                if (
+                                    status == 200
+                                    and r.headers.get("x-cachekit-digest")
+                                    != f"xxh3-128={xxhash.xxh3_128_hexdigest(want)}"
+                                ):
                                     ok = False
                         except httpx.HTTPError as e:
                             with lock:
@@ -956,7 +1040,10 @@ def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
             while time.monotonic() < stop_at:
                 for p in workers:
                     try:
-                        if any(conn.status == psutil.CONN_ESTABLISHED and conn.laddr.port == port for conn in p.net_connections("tcp")):
+                        if any(
+                            conn.status == psutil.CONN_ESTABLISHED and conn.laddr.port == port
+                            for conn in p.net_connections("tcp")
+                        ):
                             served_by[p.pid] += 1
                     except psutil.Error:
                         pass
@@ -977,8 +1064,11 @@ def test_two_workers_sixteen_clients(big_root: Path, tmp_path: Path) -> None:
             t.join()
 
         growth = {pid: (peak - rss_before[pid]) >> 20 for pid, peak in peak_server.items()}
-        print(f"16 clients x 8 s: {stats['requests']} requests, {stats['bytes'] / 1e9:.2f} GB verified; connections seen per "
-              f"worker {served_by}; server RSS growth MiB {growth}; client RSS growth {(peak_client - client_rss_before) >> 20} MiB")
+        print(
+            f"16 clients x 8 s: {stats['requests']} requests, {stats['bytes'] / 1e9:.2f} GB verified; connections seen "
+            f"per worker {served_by}; server RSS growth MiB {growth}; client RSS growth "
+            f"{(peak_client - client_rss_before) >> 20} MiB"
+        )
         assert not errors, errors[:5]
         assert stats["requests"] >= 50, stats
         assert all(n > 0 for n in served_by.values()), served_by  # both workers accepted connections
@@ -1039,7 +1129,9 @@ def test_two_workers_count_together(big_root: Path, tmp_path: Path, given_dir: b
         if given_dir:
             assert directory == env[MULTIPROC_ENV]
         else:
-            assert Path(directory).name.startswith("cachekit-metrics-") and Path(directory).stat().st_mode & 0o777 == 0o700
+            assert (
+                Path(directory).name.startswith("cachekit-metrics-") and Path(directory).stat().st_mode & 0o777 == 0o700
+            )
 
         # An exact number of requests over new connections, a different number served by each worker.
         found, missing, listed, body = 0, 0, 0, 0

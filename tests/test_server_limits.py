@@ -59,7 +59,7 @@ def _closed_by_server(s: socket.socket, wait: float) -> bool:
     s.settimeout(wait)
     try:
         return s.recv(1 << 16) == b""
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         return False
     except OSError:  # reset
         return True
@@ -152,7 +152,7 @@ def test_silent_and_slow_heads_are_cut_at_the_header_deadline(small) -> None:
             if not chunk:
                 break
             answer += chunk
-        except (TimeoutError, socket.timeout):
+        except TimeoutError:
             continue
         except OSError:
             break
@@ -222,7 +222,10 @@ def test_repeated_log_messages_are_rate_limited() -> None:
         log.error("socket.accept() out of system resource\nsocket: <listening socket>", exc_info=(OSError, err, None))
     finally:
         log.removeHandler(handler)
-    assert [r.getMessage().split("\n")[0] for r in records][:2] == ["socket.accept() out of system resource", "another message"]
+    assert [r.getMessage().split("\n")[0] for r in records][:2] == [
+        "socket.accept() out of system resource",
+        "another message",
+    ]
     assert len(records) == 3
     assert all(r.exc_info is None for r in records)  # resource errors: one line, no traceback
     assert "OSError: [Errno 24] Too many open files" in records[0].getMessage()
@@ -234,5 +237,5 @@ def test_limit_settings_are_validated(tmp_path: Path) -> None:
 
     with pytest.raises(ConfigError) as e:
         ServerConfig(root=tmp_path, header_timeout=0, keep_alive_timeout=-1, max_connections=0, max_header_bytes=10,
-                     max_headers=1).validate()
+                     max_headers=1)
     assert len(e.value.problems) == 5, e.value.problems

@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
@@ -89,4 +88,9 @@ def test_operation_conforms_to_its_schema(api_schema: Any, method: str, path: st
     operation = api_schema[path][method]
     _run(operation.as_strategy(GenerationMode.POSITIVE), 40)
     if "{" in path:  # real names and keys too: generated strings almost never name a served cache
-        _run(operation.as_strategy(path_parameters={"name": "oft.zarr", **({"key": "zarr.json"} if "{key}" in path else {})}), 5)
+        _run(
+            operation.as_strategy(
+                path_parameters={"name": "oft.zarr", **({"key": "zarr.json"} if "{key}" in path else {})}
+            ),
+            5,
+        )

@@ -14,17 +14,31 @@ import pytest
 import torch
 
 from cachekit.errors import TeacherError
-from cachekit.prune import BlockKept, ParamCounts, PruningRecord, TeacherRef, read_pruning, save_student, slice_width, student_config
-from cachekit.prune import teacher_digest_of
+from cachekit.fingerprint import digest_json
+from cachekit.prune import (
+    BlockKept,
+    ParamCounts,
+    PruningRecord,
+    TeacherRef,
+    read_pruning,
+    save_student,
+    slice_width,
+    student_config,
+    teacher_digest_of,
+)
 from cachekit.teachers import CogactTeacher, OftTeacher, load_teacher, save_teacher
 from cachekit.teachers.cogact import TOY_COGACT
 from cachekit.teachers.oft import TINY_OFT, TOY_OFT
 from cachekit.teachers.prismatic import LayerWidth, LlmConfig
-from cachekit.fingerprint import digest_json
 from tests.test_teachers import STATS, make_row, prepared
 
-GQA_OFT = TINY_OFT.model_copy(update={"llm": TINY_OFT.llm.model_copy(update={"num_attention_heads": 4, "num_key_value_heads": 2,
-                                                                               "num_hidden_layers": 3})})
+GQA_OFT = TINY_OFT.model_copy(
+    update={
+        "llm": TINY_OFT.llm.model_copy(
+            update={"num_attention_heads": 4, "num_key_value_heads": 2, "num_hidden_layers": 3}
+        )
+    }
+)
 
 
 def teacher_of(cfg, name):
@@ -72,10 +86,19 @@ def zeroed_dense(teacher, blocks: list[BlockKept]):
 
 def record_for(teacher, blocks) -> PruningRecord:
     prov = teacher.provenance()
-    return PruningRecord(method="width", criterion="random", nominal_ratio=0.5, target_reduction=None,
-                         teacher=TeacherRef(name=prov.name, family=prov.family, weights_digest=prov.weights_digest,
-                                            config_digest=prov.config_digest),
-                         calibration=None, blocks=blocks, params=ParamCounts(backbone_before=2, backbone_after=1), effective_reduction=0.5)
+    return PruningRecord(
+        method="width",
+        criterion="random",
+        nominal_ratio=0.5,
+        target_reduction=None,
+        teacher=TeacherRef(
+            name=prov.name, family=prov.family, weights_digest=prov.weights_digest, config_digest=prov.config_digest
+        ),
+        calibration=None,
+        blocks=blocks,
+        params=ParamCounts(backbone_before=2, backbone_after=1),
+        effective_reduction=0.5,
+    )
 
 
 @pytest.mark.parametrize("cfg,name", [(TOY_OFT, "toy-oft"), (TOY_COGACT, "toy-cogact"), (GQA_OFT, "gqa-oft")])

@@ -42,10 +42,20 @@ def make_row(i: int, horizon: int, *, task: str | None = None, pad_from: int | N
     if pad_from is not None:
         pad[pad_from:] = True
         actions[pad_from:] = actions[pad_from - 1]  # lerobot repeats the last action past the end
-    return SourceRow(images={"primary": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
-                             "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)},
-                     state=rng.uniform(-1.5, 1.5, 8).astype(np.float32), actions=actions, action_is_pad=pad,
-                     task=task or TASKS[i % len(TASKS)], episode_index=i // 3, frame_index=i % 3, index=i, task_index=i % len(TASKS))
+    return SourceRow(
+        images={
+            "primary": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        },
+        state=rng.uniform(-1.5, 1.5, 8).astype(np.float32),
+        actions=actions,
+        action_is_pad=pad,
+        task=task or TASKS[i % len(TASKS)],
+        episode_index=i // 3,
+        frame_index=i % 3,
+        index=i,
+        task_index=i % len(TASKS),
+    )
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -123,9 +133,13 @@ def test_rows_do_not_depend_on_batch_composition(teacher, batch, outputs):
     for idx in ([2], [3, 0], [1, 3, 2, 0]):
         part = teacher.forward(inputs_of(batch, idx))
         for k in outputs:
-            torch.testing.assert_close(part[k].float(), outputs[k][idx].float(), rtol=0, atol=1e-5 if k == "teacher/actions" else 2e-2)
+            torch.testing.assert_close(
+                part[k].float(), outputs[k][idx].float(), rtol=0, atol=1e-5 if k == "teacher/actions" else 2e-2
+            )
         if teacher.family == "cogact":
-            assert torch.equal(teacher.initial_noise(inputs_of(batch, idx)), teacher.initial_noise(inputs_of(batch))[idx])
+            assert torch.equal(
+                teacher.initial_noise(inputs_of(batch, idx)), teacher.initial_noise(inputs_of(batch))[idx]
+            )
 
 
 def test_prepare_is_deterministic_and_pickles_small(teacher, rows):
@@ -167,13 +181,17 @@ def test_frames_and_load_time_normalization(teacher, rows, batch):
             img = resize(row.images[cam], (S, S), c.resize)
             if teacher.family == "oft":
                 side = S * 0.9**0.5
-                img = resize(img, (S, S), "bilinear", box=((S - side) / 2, (S - side) / 2, (S + side) / 2, (S + side) / 2))
+                img = resize(
+                    img, (S, S), "bilinear", box=((S - side) / 2, (S - side) / 2, (S + side) / 2, (S + side) / 2)
+                )
             assert np.array_equal(batch[f"inputs/image_{cam}"][i].numpy(), img), (i, cam)
     x = teacher.collate(inputs_of(batch))["inputs/image_primary"]
     assert x.shape == (len(rows), 3 * len(c.vision), S, S) and x.dtype == torch.float32
     raw = batch["inputs/image_primary"].permute(0, 3, 1, 2).double() / 255
     for i, tower in enumerate(c.vision):
-        want = (raw - torch.tensor(tower.mean, dtype=torch.float64).view(1, 3, 1, 1)) / torch.tensor(tower.std, dtype=torch.float64).view(1, 3, 1, 1)
+        want = (raw - torch.tensor(tower.mean, dtype=torch.float64).view(1, 3, 1, 1)) / torch.tensor(
+            tower.std, dtype=torch.float64
+        ).view(1, 3, 1, 1)
         torch.testing.assert_close(x[:, 3 * i : 3 * i + 3].double(), want, rtol=0, atol=1e-5)
     assert [t.name for t in c.vision] == ["dino", "siglip"]
 
@@ -193,10 +211,15 @@ def test_save_load_round_trip_is_bitwise(teacher, batch, outputs, tmp_path):
     assert torch.equal(full_a, full_b)
     p, q = teacher.provenance(), loaded.provenance()
     assert (p.weights_digest, p.config_digest, p.family) == (q.weights_digest, q.config_digest, q.family)
-    assert p.weights_digest == xxhash.xxh3_128_hexdigest((d / WEIGHTS_FILE).read_bytes()) == file_digest(d / WEIGHTS_FILE)
+    assert (
+        p.weights_digest == xxhash.xxh3_128_hexdigest((d / WEIGHTS_FILE).read_bytes()) == file_digest(d / WEIGHTS_FILE)
+    )
     assert q.name == str(d) and p.config == cfg
     assert loaded.preprocessing_config() == teacher.preprocessing_config()  # same tokenizer after the round trip
-    assert loaded.prepare(make_row(0, teacher.spec.action_horizon))["inputs/token_ids"].tolist() == batch["inputs/token_ids"][0].tolist()
+    assert (
+        loaded.prepare(make_row(0, teacher.spec.action_horizon))["inputs/token_ids"].tolist()
+        == batch["inputs/token_ids"][0].tolist()
+    )
     with pytest.raises(TeacherError, match="not empty"):
         save_teacher(teacher, d)
 
@@ -282,7 +305,9 @@ def test_cached_positions_match_an_independent_reading(teacher, batch, outputs):
         if teacher.family == "oft":
             assert ids[1 : 2 * P + 1] == [-1] * (2 * P) and ids[2 * P + 1] == -2  # both images, then proprio
             s = max(i for i in range(last + 1) if ids[i] == space)
-            assert ids[s + 1 : s + 57] == [teacher.config.action_placeholder_id] * 56 and ids[s + 57] == eos == ids[last]
+            assert (
+                ids[s + 1 : s + 57] == [teacher.config.action_placeholder_id] * 56 and ids[s + 57] == eos == ids[last]
+            )
             assert s == 2 * P + n  # the documented layout
             want = full[b, s : s + 56]  # the space token through the 55th placeholder
             assert (seq.embeds[b, s + 1 : s + 57] == 0).all()
@@ -353,6 +378,43 @@ def test_cogact_sampling_is_seeded_per_row(tmp_path):
     assert not torch.equal(raw[0], other[0])
 
 
+def test_cogact_ddim_with_guidance_equals_guided_diffusions_respaced_sampler():
+    """CogACT's predict_action path written out as guided-diffusion runs it: the 100-step squaredcos_cap_v2
+    schedule respaced to "ddim10" (new betas 1 - abar_t / abar_prev over the kept steps, whose alphas then
+    accumulate again), the model called on [x, x] with [cognition, uncondition] and its noise guided
+    eps_u + 1.5 (eps_c - eps_u), DDIM with eta 0 and no clipping of x0, in float64."""
+    import math
+
+    am = fresh("tiny-cogact").model.action_model.eval()
+    assert (am.cfg.diffusion_steps, am.cfg.ddim_steps, am.cfg.cfg_scale) == (100, 10, 1.5)
+    abar = [math.cos((t / 100 + 0.008) / 1.008 * math.pi / 2) ** 2 for t in range(101)]
+    betas = [min(1 - abar[t + 1] / abar[t], 0.999) for t in range(100)]
+    full = np.cumprod(1 - np.array(betas))
+    kept = list(range(0, 100, 10))  # space_timesteps(100, "ddim10")
+    last, new_betas = 1.0, []
+    for t in kept:
+        new_betas.append(1 - full[t] / last)
+        last = full[t]
+    ac = np.cumprod(1 - np.array(new_betas))
+    ac_prev = np.append(1.0, ac[:-1])
+    g = torch.Generator().manual_seed(3)
+    cond = torch.randn(2, am.net.z_embedder.uncondition.shape[-1], generator=g)
+    noise = torch.randn(2, 16, 7, generator=g)
+    z = torch.cat([cond[:, None], am.net.z_embedder.uncondition.expand(2, 1, -1)])
+    x = noise.double()
+    with torch.no_grad():
+        for i in reversed(range(10)):
+            out = am.net(torch.cat([x, x]).float(), torch.full((4,), kept[i], dtype=torch.long), z).double()
+            eps = out[2:] + 1.5 * (out[:2] - out[2:])
+            x0 = x / math.sqrt(ac[i]) - math.sqrt(1 / ac[i] - 1) * eps
+            eps = (x / math.sqrt(ac[i]) - x0) / math.sqrt(1 / ac[i] - 1)  # guided-diffusion's eps from x0
+            x = x0 * math.sqrt(ac_prev[i]) + math.sqrt(1 - ac_prev[i]) * eps
+        got = am.sample(cond, noise)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got.double(), x, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(got, noise, atol=1e-2)
+
+
 def test_losses_are_reproducible_and_differentiable():
     for name in FAMILIES:
         t = fresh(name)
@@ -415,8 +477,10 @@ def test_build_a_cache_and_recompute_it(name, toy_dataset, tmp_path):
     from cachekit.recompute import recompute
 
     out = str(tmp_path / "cache")
-    manifest = build(BuildOptions(dataset=str(toy_dataset), teacher=name, out=out, num_workers=0, shard_rows=16, progress=False),
-                     log=lambda s: None)
+    manifest = build(
+        BuildOptions(dataset=str(toy_dataset), teacher=name, out=out, num_workers=0, shard_rows=16, progress=False),
+        log=lambda s: None,
+    )
     assert manifest is not None and manifest.status == "complete" and manifest.provenance.teacher.name == name
     reader = CacheReader(out)
     spec = load_teacher(name).spec

@@ -147,7 +147,7 @@ def test_parquet_matches_rollouts(root, rollouts):
     assert episode_lengths(data) == [len(r["state"]) for r in rollouts]
     np.testing.assert_array_equal(data["index"], np.arange(len(data["index"])))
     start = 0
-    for k, r in enumerate(rollouts):
+    for r in rollouts:
         n = len(r["state"])
         sl = slice(start, start + n)
         np.testing.assert_array_equal(data["observation.state"][sl], r["state"])

@@ -16,9 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from tests._upstream import STATISTICS, UP_COGACT, UP_OFT, tokenizer, write_cogact, write_oft
-from cachekit.errors import TeacherError
 from cachekit.teachers import CogactTeacher, OftTeacher, load_teacher, save_teacher
+from tests._upstream import STATISTICS, UP_COGACT, UP_OFT, tokenizer, write_cogact, write_oft
 from tests.conftest import run_cli
 
 CLASSES = {"oft": (OftTeacher, UP_OFT), "cogact": (CogactTeacher, UP_COGACT)}
@@ -43,7 +42,9 @@ def dirs(tmp_path_factory):
         if family == "oft":
             up = write_oft(state, root / "oft-upstream")
         else:
-            ema = {k: (v + 0.5 if k.startswith("action_model.") and v.is_floating_point() else v) for k, v in state.items()}
+            ema = {
+                k: (v + 0.5 if k.startswith("action_model.") and v.is_floating_point() else v) for k, v in state.items()
+            }
             up = write_cogact(ema, root / "cogact-upstream", ema=state)  # EMA = the cachekit weights; raw ones differ
         out[family] = (ours, up, state)
     out["tok"] = root / "tok"
@@ -73,8 +74,12 @@ def test_upstream_layout_loads_the_same_weights(family, dirs):
         assert torch.equal(w, state["action_model.net.x_embedder.linear.weight"] + 0.5)
     else:
         assert ignored == {}
-        assert set(t.mapping.summary()["mapped_per_file"]) == {"model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors",
-                                                               "action_head--150000_checkpoint.pt", "proprio_projector--150000_checkpoint.pt"}
+        assert set(t.mapping.summary()["mapped_per_file"]) == {
+            "model-00001-of-00002.safetensors",
+            "model-00002-of-00002.safetensors",
+            "action_head--150000_checkpoint.pt",
+            "proprio_projector--150000_checkpoint.pt",
+        }
 
 
 @pytest.mark.slow
@@ -90,31 +95,73 @@ def test_upstream_cachekit_and_imported_builds_have_one_fingerprint(family, dirs
     assert (imported / "model.safetensors").is_file() and (imported / "dataset_statistics.json").is_file()
     prints = {}
     for name, src, flags in (("cachekit", ours, []), ("upstream", up, extra), ("imported", imported, [])):
-        res = run_cli("build", "--dataset", str(toy_root), "--teacher", str(src), "--out", str(tmp_path / f"{name}.zarr"), "--num-workers", "0",
-                      "--quiet", "--shard-rows", "32", "--batch-size", "8", "--episodes", "0-1", "--json", "--unnorm-key", "libero_10", *flags)
+        res = run_cli(
+            "build",
+            "--dataset",
+            str(toy_root),
+            "--teacher",
+            str(src),
+            "--out",
+            str(tmp_path / f"{name}.zarr"),
+            "--num-workers",
+            "0",
+            "--quiet",
+            "--shard-rows",
+            "32",
+            "--batch-size",
+            "8",
+            "--episodes",
+            "0-1",
+            "--json",
+            "--unnorm-key",
+            "libero_10",
+            *flags,
+        )
         prints[name] = json.loads(res.stdout)["fingerprint"]
     assert len(set(prints.values())) == 1, prints
     from cachekit.reader import CacheReader
 
     m = CacheReader(str(tmp_path / "upstream.zarr")).manifest
     acts = m.provenance.preprocessing["actions"]
-    assert acts["statistics"]["unnorm_key"] == "libero_10_no_noops" and acts["statistics"]["source"] == "dataset_statistics.json"
+    assert (
+        acts["statistics"]["unnorm_key"] == "libero_10_no_noops"
+        and acts["statistics"]["source"] == "dataset_statistics.json"
+    )
     assert acts["eps"] == 1e-8 and acts["zero"] == [False] * 4 + [True, False, False]
     assert m.provenance.teacher.config["upstream"]["layout"] in ("openvla-oft", "cogact")
-    res = json.loads(run_cli("verify", str(tmp_path / "upstream.zarr"), "--recompute", "--shards", "1", "--teacher", str(up), *extra, "--json").stdout)
+    res = json.loads(
+        run_cli(
+            "verify",
+            str(tmp_path / "upstream.zarr"),
+            "--recompute",
+            "--shards",
+            "1",
+            "--teacher",
+            str(up),
+            *extra,
+            "--json",
+        ).stdout
+    )
     assert res["ok"]
 
 
 def test_inspect_teacher(dirs):
     oft = json.loads(run_cli("inspect-teacher", str(dirs["oft"][1]), "--json").stdout)
     assert (oft["family"], oft["layout"]) == ("oft", "openvla-oft")
-    assert oft["statistics"] == {"origin": "dataset_statistics.json", "keys": ["libero_10_no_noops"], "chosen": "libero_10_no_noops"}
+    assert oft["statistics"] == {
+        "origin": "dataset_statistics.json",
+        "keys": ["libero_10_no_noops"],
+        "chosen": "libero_10_no_noops",
+    }
     t, state = _ours("oft")
     assert oft["parameters"]["total"] == sum(v.numel() for v in state.values())
     assert oft["parameters"]["action_head"] == sum(v.numel() for k, v in state.items() if k.startswith("action_head."))
     assert oft["keys"]["mapped"] == len(state)
     text = run_cli("inspect-teacher", str(dirs["cogact"][1]), "--tokenizer", str(dirs["tok"])).stdout
-    assert "cogact teacher, cogact layout" in text and "ema_diffusion/net.history_embedder.linear.bias: unused by CogACT" in text
+    assert (
+        "cogact teacher, cogact layout" in text
+        and "ema_diffusion/net.history_embedder.linear.bias: unused by CogACT" in text
+    )
 
 
 # -- the 7B key sets, from the upstream constructors on the meta device --------------------------------------
@@ -137,7 +184,8 @@ def _llama_7b_keys(prefix: str) -> dict[str, tuple[int, ...]]:
     from transformers import LlamaConfig, LlamaForCausalLM
 
     with torch.device("meta"):
-        m = LlamaForCausalLM(LlamaConfig(vocab_size=32064, rms_norm_eps=1e-5))  # Llama-2-7B (LlamaConfig's defaults) padded to 32064
+        # Llama-2-7B (LlamaConfig's defaults) padded to 32064
+        m = LlamaForCausalLM(LlamaConfig(vocab_size=32064, rms_norm_eps=1e-5))
     return {prefix + k: tuple(v.shape) for k, v in m.state_dict().items()}
 
 
@@ -145,17 +193,40 @@ def test_full_size_oft_key_set_maps_completely():
     from cachekit.teachers.upstream import KeyMapping, Source
     from cachekit.teachers.upstream_oft import _map_vlm_key, _strip_module, _towers
 
-    up = {**_timm_keys("vit_large_patch14_reg4_dinov2", "vision_backbone.featurizer.", rename_gamma=True),
-          **_timm_keys("vit_so400m_patch14_siglip_224", "vision_backbone.fused_featurizer.", rename_gamma=True),
-          "projector.fc1.weight": (8704, 2176), "projector.fc1.bias": (8704,), "projector.fc2.weight": (4096, 8704),
-          "projector.fc2.bias": (4096,), "projector.fc3.weight": (4096, 4096), "projector.fc3.bias": (4096,), **_llama_7b_keys("language_model.")}
-    head = {"module.model.layer_norm1.weight": (28672,), "module.model.layer_norm1.bias": (28672,), "module.model.fc1.weight": (4096, 28672),
-            "module.model.fc1.bias": (4096,), "module.model.layer_norm2.weight": (4096,), "module.model.layer_norm2.bias": (4096,),
-            "module.model.fc2.weight": (7, 4096), "module.model.fc2.bias": (7,)}
+    up = {
+        **_timm_keys("vit_large_patch14_reg4_dinov2", "vision_backbone.featurizer.", rename_gamma=True),
+        **_timm_keys("vit_so400m_patch14_siglip_224", "vision_backbone.fused_featurizer.", rename_gamma=True),
+        "projector.fc1.weight": (8704, 2176),
+        "projector.fc1.bias": (8704,),
+        "projector.fc2.weight": (4096, 8704),
+        "projector.fc2.bias": (4096,),
+        "projector.fc3.weight": (4096, 4096),
+        "projector.fc3.bias": (4096,),
+        **_llama_7b_keys("language_model."),
+    }
+    head = {
+        "module.model.layer_norm1.weight": (28672,),
+        "module.model.layer_norm1.bias": (28672,),
+        "module.model.fc1.weight": (4096, 28672),
+        "module.model.fc1.bias": (4096,),
+        "module.model.layer_norm2.weight": (4096,),
+        "module.model.layer_norm2.bias": (4096,),
+        "module.model.fc2.weight": (7, 4096),
+        "module.model.fc2.bias": (7,),
+    }
     for i in range(2):
-        head |= {f"module.model.mlp_resnet_blocks.{i}.ffn.0.weight": (4096,), f"module.model.mlp_resnet_blocks.{i}.ffn.0.bias": (4096,),
-                 f"module.model.mlp_resnet_blocks.{i}.ffn.1.weight": (4096, 4096), f"module.model.mlp_resnet_blocks.{i}.ffn.1.bias": (4096,)}
-    proprio = {"module.fc1.weight": (4096, 8), "module.fc1.bias": (4096,), "module.fc2.weight": (4096, 4096), "module.fc2.bias": (4096,)}
+        head |= {
+            f"module.model.mlp_resnet_blocks.{i}.ffn.0.weight": (4096,),
+            f"module.model.mlp_resnet_blocks.{i}.ffn.0.bias": (4096,),
+            f"module.model.mlp_resnet_blocks.{i}.ffn.1.weight": (4096, 4096),
+            f"module.model.mlp_resnet_blocks.{i}.ffn.1.bias": (4096,),
+        }
+    proprio = {
+        "module.fc1.weight": (4096, 8),
+        "module.fc1.bias": (4096,),
+        "module.fc2.weight": (4096, 4096),
+        "module.fc2.bias": (4096,),
+    }
     mapping = KeyMapping()
     for k, s in up.items():
         mapping.add(_map_vlm_key(k) or k, Source("model.safetensors", k, s))
@@ -166,7 +237,9 @@ def test_full_size_oft_key_set_maps_completely():
     preset = load_teacher("oft-7b")
     model = preset.build_model("meta")
     mapping.check({k: tuple(v.shape) for k, v in model.state_dict().items()}, "oft-7b")
-    assert sum(np.prod(s) for s in [*up.values(), *head.values(), *proprio.values()]) == sum(p.numel() for p in model.parameters())
+    assert sum(np.prod(s) for s in [*up.values(), *head.values(), *proprio.values()]) == sum(
+        p.numel() for p in model.parameters()
+    )
     dino, siglip = _towers({k: s.shape for k, s in mapping.mapped.items()}, "oft-7b")
     assert (dino, siglip) == preset.config.vision  # the towers read from the shapes are the preset's
 
@@ -175,21 +248,49 @@ def test_full_size_cogact_key_set_maps_completely():
     from cachekit.teachers.upstream import KeyMapping, Source
     from cachekit.teachers.upstream_cogact import _llm, _target
 
-    parts = {"vision_backbone": {**_timm_keys("vit_large_patch14_reg4_dinov2", "dino_featurizer.", rename_gamma=False),
-                                 **_timm_keys("vit_so400m_patch14_siglip_224", "siglip_featurizer.", rename_gamma=False)},
-             "projector": {"projector.0.weight": (8704, 2176), "projector.0.bias": (8704,), "projector.2.weight": (4096, 8704),
-                           "projector.2.bias": (4096,), "projector.4.weight": (4096, 4096), "projector.4.bias": (4096,)},
-             "llm_backbone": _llama_7b_keys("llm.")}
+    parts = {
+        "vision_backbone": {
+            **_timm_keys("vit_large_patch14_reg4_dinov2", "dino_featurizer.", rename_gamma=False),
+            **_timm_keys("vit_so400m_patch14_siglip_224", "siglip_featurizer.", rename_gamma=False),
+        },
+        "projector": {
+            "projector.0.weight": (8704, 2176),
+            "projector.0.bias": (8704,),
+            "projector.2.weight": (4096, 8704),
+            "projector.2.bias": (4096,),
+            "projector.4.weight": (4096, 4096),
+            "projector.4.bias": (4096,),
+        },
+        "llm_backbone": _llama_7b_keys("llm."),
+    }
     H, mlp = 768, 3072  # DiT-B
-    net = {"net.history_embedder.linear.weight": (H, 7), "net.history_embedder.linear.bias": (H,), "net.x_embedder.linear.weight": (H, 7),
-           "net.x_embedder.linear.bias": (H,), "net.t_embedder.mlp.0.weight": (H, 256), "net.t_embedder.mlp.0.bias": (H,),
-           "net.t_embedder.mlp.2.weight": (H, H), "net.t_embedder.mlp.2.bias": (H,), "net.z_embedder.linear.weight": (H, 4096),
-           "net.z_embedder.linear.bias": (H,), "net.z_embedder.uncondition": (1, 4096), "net.positional_embedding": (17, H),
-           "net.final_layer.linear.weight": (7, H), "net.final_layer.linear.bias": (7,)}
+    net = {
+        "net.history_embedder.linear.weight": (H, 7),
+        "net.history_embedder.linear.bias": (H,),
+        "net.x_embedder.linear.weight": (H, 7),
+        "net.x_embedder.linear.bias": (H,),
+        "net.t_embedder.mlp.0.weight": (H, 256),
+        "net.t_embedder.mlp.0.bias": (H,),
+        "net.t_embedder.mlp.2.weight": (H, H),
+        "net.t_embedder.mlp.2.bias": (H,),
+        "net.z_embedder.linear.weight": (H, 4096),
+        "net.z_embedder.linear.bias": (H,),
+        "net.z_embedder.uncondition": (1, 4096),
+        "net.positional_embedding": (17, H),
+        "net.final_layer.linear.weight": (7, H),
+        "net.final_layer.linear.bias": (7,),
+    }
     for i in range(12):
-        net |= {f"net.blocks.{i}.attn.qkv.weight": (3 * H, H), f"net.blocks.{i}.attn.qkv.bias": (3 * H,), f"net.blocks.{i}.attn.proj.weight": (H, H),
-                f"net.blocks.{i}.attn.proj.bias": (H,), f"net.blocks.{i}.mlp.fc1.weight": (mlp, H), f"net.blocks.{i}.mlp.fc1.bias": (mlp,),
-                f"net.blocks.{i}.mlp.fc2.weight": (H, mlp), f"net.blocks.{i}.mlp.fc2.bias": (H,)}
+        net |= {
+            f"net.blocks.{i}.attn.qkv.weight": (3 * H, H),
+            f"net.blocks.{i}.attn.qkv.bias": (3 * H,),
+            f"net.blocks.{i}.attn.proj.weight": (H, H),
+            f"net.blocks.{i}.attn.proj.bias": (H,),
+            f"net.blocks.{i}.mlp.fc1.weight": (mlp, H),
+            f"net.blocks.{i}.mlp.fc1.bias": (mlp,),
+            f"net.blocks.{i}.mlp.fc2.weight": (H, mlp),
+            f"net.blocks.{i}.mlp.fc2.bias": (H,),
+        }
     parts["action_model"] = net
     mapping, used = KeyMapping(), 0
     for part, keys in parts.items():
@@ -203,8 +304,13 @@ def test_full_size_cogact_key_set_maps_completely():
     model = load_teacher("cogact-7b").build_model("meta")
     mapping.check({k: tuple(v.shape) for k, v in model.state_dict().items()}, "cogact-7b")
     assert used == sum(p.numel() for p in model.parameters())
-    assert sorted(mapping.ignored) == ["action_model/net.history_embedder.linear.bias", "action_model/net.history_embedder.linear.weight"]
-    assert _llm({k: s.shape for k, s in mapping.mapped.items()}, "x") == load_teacher("cogact-7b").config.llm.model_copy(update={"vocab_size": 32064})
+    assert sorted(mapping.ignored) == [
+        "action_model/net.history_embedder.linear.bias",
+        "action_model/net.history_embedder.linear.weight",
+    ]
+    assert _llm({k: s.shape for k, s in mapping.mapped.items()}, "x") == load_teacher(
+        "cogact-7b"
+    ).config.llm.model_copy(update={"vocab_size": 32064})
 
 
 # -- bad inputs: one line, exit 2 ------------------------------------------------------------------------------
@@ -251,7 +357,9 @@ def test_bad_upstream_checkpoints(dirs, tmp_path):
     cases.append((d, [], "no action_head--*_checkpoint.pt"))
     d = _copy(oft, tmp_path / "twoheads")
     shutil.copy(d / "action_head--150000_checkpoint.pt", d / "action_head--50000_checkpoint.pt")
-    cases.append((d, [], "several action_head files (action_head--150000_checkpoint.pt, action_head--50000_checkpoint.pt)"))
+    cases.append(
+        (d, [], "several action_head files (action_head--150000_checkpoint.pt, action_head--50000_checkpoint.pt)")
+    )
     d = _copy(oft, tmp_path / "pickled")
     torch.save({"model.fc1.weight": torch.nn.Linear(2, 2)}, d / "proprio_projector--150000_checkpoint.pt")
     cases.append((d, [], "refusing"))
@@ -271,9 +379,36 @@ def test_bad_upstream_checkpoints(dirs, tmp_path):
     (d / "tokenizer.json").unlink()
     cases.append((d, [], "no tokenizer.json"))
     d = _copy(oft, tmp_path / "twostats")
-    (d / "dataset_statistics.json").write_text(json.dumps({**STATISTICS, "libero_goal_no_noops": STATISTICS["libero_10_no_noops"]}))
+    (d / "dataset_statistics.json").write_text(
+        json.dumps({**STATISTICS, "libero_goal_no_noops": STATISTICS["libero_10_no_noops"]})
+    )
     cases.append((d, [], "choose one with --unnorm-key (libero_10_no_noops, libero_goal_no_noops)"))
-    cases.append((oft, ["--unnorm-key", "bridge"], "--unnorm-key 'bridge' is not in dataset_statistics.json (keys: libero_10_no_noops)"))
+    cases.append(
+        (
+            oft,
+            ["--unnorm-key", "bridge"],
+            "--unnorm-key 'bridge' is not in dataset_statistics.json (keys: libero_10_no_noops)",
+        )
+    )
+    d = _copy(oft, tmp_path / "nostats")
+    (d / "dataset_statistics.json").unlink()
+    cases.append((d, ["--unnorm-key", "libero_10"],
+                  "--unnorm-key 'libero_10' given but it has no dataset_statistics.json nor norm_stats"))
+    d = _copy(oft, tmp_path / "badstats")
+    (d / "dataset_statistics.json").write_text("{not json")
+    cases.append((d, [], "dataset_statistics.json is not readable JSON"))
+    d = _copy(oft, tmp_path / "llm")
+    _edit_json(d / "config.json", llm_backbone_id="mistral-v0.1-7b-pure")
+    cases.append((d, [], "llm_backbone_id 'mistral-v0.1-7b-pure' is not a Llama-2 backbone"))
+    d = _copy(cog, tmp_path / "twockpts")
+    (ckpt,) = (d / "checkpoints").glob("*.pt")
+    shutil.copy(ckpt, d / "checkpoints" / "step-000001.pt")
+    names = ", ".join(sorted(p.name for p in (d / "checkpoints").glob("*.pt")))
+    cases.append((d, tok, f"expected one checkpoints/*.pt, found {names}"))
+    d = _copy(cog, tmp_path / "basevlm")
+    vla = {**json.loads((d / "config.json").read_text())["vla"], "base_vlm": "prism-clip-224px+7b"}
+    _edit_json(d / "config.json", vla=vla)
+    cases.append((d, tok, "vla.base_vlm 'prism-clip-224px+7b' is not a DINOv2+SigLIP 224px Prismatic VLM"))
     cases.append((cog, [], "ships no tokenizer: pass --tokenizer DIR"))
     cases.append((cog, ["--tokenizer", str(tmp_path)], "no tokenizer.json there"))
     d = _copy(cog, tmp_path / "nockpt")
@@ -313,12 +448,17 @@ def test_checkpoint_statistics_normalize_with_upstreams_formula(dirs):
         y = min(max(y, -1.0), 1.0) if s["mask"][i] else x
         want.append(0.0 if s["min"][i] == s["max"][i] else y)
     np.testing.assert_array_equal(got[0], np.array(want, np.float32))
-    assert got[0, 4] == 0.0 and got[0, 6] == np.float32(0.6) and got[0, 2] == 1.0  # zeroed constant dim, raw gripper, clipped
+    # zeroed constant dim, raw gripper, clipped
+    assert got[0, 4] == 0.0 and got[0, 6] == np.float32(0.6) and got[0, 2] == 1.0
     from cachekit.teachers.statistics import checkpoint_normalizers, select_statistics
 
     # q01 == q99 but min != max: upstream's 1e-8 sends x == q01 to -1 and x > q01 to +1 (the old rule gave 0)
-    entry = {"action": {"q01": [0.2, 0.0], "q99": [0.2, 1.0], "min": [-1.0, 0.0], "max": [1.0, 1.0], "mask": [True, True]}}
-    norm, _ = checkpoint_normalizers(select_statistics({"k": entry}, None, where="x", origin="test"), action_dim=2, proprio_dim=None, where="x")
+    entry = {
+        "action": {"q01": [0.2, 0.0], "q99": [0.2, 1.0], "min": [-1.0, 0.0], "max": [1.0, 1.0], "mask": [True, True]}
+    }
+    norm, _ = checkpoint_normalizers(
+        select_statistics({"k": entry}, None, where="x", origin="test"), action_dim=2, proprio_dim=None, where="x"
+    )
     assert norm(np.array([0.2, 0.25], np.float32)).tolist() == [-1.0, -0.5]
     assert norm(np.array([0.2000001, 0.75], np.float32)).tolist() == [1.0, 0.5]
     p = t.proprio_normalizer(np.array([0.5, -3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5], np.float32))
@@ -347,10 +487,13 @@ def test_normalize_and_unnormalize_known_answers_with_upstreams_eps():
 
 def test_dataset_statistics_kind_is_recorded_honestly():
     t = load_teacher("tiny-oft")
-    t.bind({"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}})
+    t.bind(
+        {"action": {"min": [-1.0] * 7, "max": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}}
+    )
     cfg = t.preprocessing_config()
     assert cfg["actions"]["kind"] == "bounds_min_max" and cfg["proprio"]["kind"] == "bounds_q99"
-    assert "statistics" not in cfg["actions"] and "eps" not in cfg["actions"]  # LeRobot stats: the old rule, goldens unchanged
+    # LeRobot stats: the old rule, goldens unchanged
+    assert "statistics" not in cfg["actions"] and "eps" not in cfg["actions"]
     syn = load_teacher("synthetic-oft")
     syn.bind({"action": {"min": [-1.0] * 7, "max": [1.0] * 7}})
     assert syn.preprocessing_config()["actions"]["kind"] == "bounds_min_max"
@@ -375,11 +518,16 @@ def test_rotation_and_jpeg_round_trip_options(tmp_path):
     decoded = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
     assert np.array_equal(jpeg.prepare_image(img), plain.prepare_image(decoded))
     assert jpeg.config.jpeg_quality == 95 and jpeg.provenance().config_digest != plain.provenance().config_digest
-    jpeg.bind({"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}})
+    jpeg.bind(
+        {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7}, "observation.state": {"q01": [-1.0] * 8, "q99": [1.0] * 8}}
+    )
     assert jpeg.preprocessing_config()["jpeg_round_trip"] == "PIL JPEG quality 95"
     err = run_cli("plan", "--teacher", "tiny-oft", "--rows", "10", "--jpeg-quality", "0", check=2).stderr.strip()
     assert "--jpeg-quality must be 1..100" in err and "\n" not in err
-    assert "transformer teachers only" in run_cli("plan", "--teacher", "synthetic-oft", "--rows", "10", "--rotate-180", check=2).stderr
+    assert (
+        "transformer teachers only"
+        in run_cli("plan", "--teacher", "synthetic-oft", "--rows", "10", "--rotate-180", check=2).stderr
+    )
 
 
 def test_oft_single_file_plain_keys_inline_stats_and_lora_listed(dirs, tmp_path):
@@ -405,22 +553,44 @@ def test_oft_single_file_plain_keys_inline_stats_and_lora_listed(dirs, tmp_path)
     t = load_teacher(str(d))
     assert t.causal is False  # OFT's bidirectional attention (test_teachers checks what the mask does)
     assert t.statistics.origin == "config.json norm_stats" and t.statistics.key == "libero_10_no_noops"
-    assert t.mapping.summary()["ignored"] == {"lora_adapter/adapter_model.safetensors": "LoRA adapter: the merged weights are used"}
+    assert t.mapping.summary()["ignored"] == {
+        "lora_adapter/adapter_model.safetensors": "LoRA adapter: the merged weights are used"
+    }
     state = dirs["oft"][2]
     for k, v in t.model.state_dict().items():
         assert torch.equal(v, state[k]), k
-    assert t.weight_files == ["action_head--150000_checkpoint.pt", "model.safetensors", "proprio_projector--150000_checkpoint.pt"]
+    assert t.weight_files == [
+        "action_head--150000_checkpoint.pt",
+        "model.safetensors",
+        "proprio_projector--150000_checkpoint.pt",
+    ]
 
 
 @pytest.mark.slow
 def test_upstream_teacher_prepares_in_spawned_workers(dirs, toy_root, tmp_path):
-    """The build's DataLoader workers get the upstream teacher by pickle (config, tokenizer, statistics, mapping; never weights)."""
+    """The build's DataLoader workers get the upstream teacher by pickle (config, tokenizer, statistics, mapping; never
+    weights)."""
     import pickle
 
     t = load_teacher(str(dirs["oft"][1]))
     _ = t.model
     blob = pickle.dumps(t)
     assert len(blob) < 2_000_000 and pickle.loads(blob)._model is None
-    res = run_cli("build", "--dataset", str(toy_root), "--teacher", str(dirs["oft"][1]), "--out", str(tmp_path / "w.zarr"), "--num-workers", "1",
-                  "--quiet", "--episodes", "0", "--shard-rows", "16", "--json")
+    res = run_cli(
+        "build",
+        "--dataset",
+        str(toy_root),
+        "--teacher",
+        str(dirs["oft"][1]),
+        "--out",
+        str(tmp_path / "w.zarr"),
+        "--num-workers",
+        "1",
+        "--quiet",
+        "--episodes",
+        "0",
+        "--shard-rows",
+        "16",
+        "--json",
+    )
     assert json.loads(res.stdout)["rows"] > 0

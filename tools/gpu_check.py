@@ -27,9 +27,10 @@ is identical and every check passed, 1 otherwise.
 
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check               # ~4 min install, then minutes
     ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 4 --teachers tiny-oft
-    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --oft-random tiny   # step 6 only, CPU rehearsal
-    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --episodes 48 --oft-episodes 0-47  # step 6 at 7B
-    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 2 --teachers tiny-oft --prune oft-7b   # + the 7B prune timing
+    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --oft-random tiny  # step 6: CPU rehearsal
+    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --teachers "" --episodes 48 --oft-episodes 0-47  # 7B
+    # + the 7B prune timing:
+    ./dev run python tools/gpu_check.py --out /tmp/gpu-check --episodes 2 --teachers tiny-oft --prune oft-7b
 
 Step 6's build loop includes the DataLoader workers' start (spawned: each imports torch and lerobot and
 opens the dataset, seconds), a fixed cost the forward-only pass does not pay: give it enough rows (the
@@ -69,10 +70,9 @@ def write_random_oft(d: Path, size: str, seed: int = 0) -> dict[str, Any]:
     """An upstream-layout OFT directory with seeded random bf16 weights (``size``: ``7b`` or ``tiny``)."""
     repo = Path(__file__).resolve().parents[1]
     sys.path.insert(0, str(repo))
-    from tests._upstream import UP_OFT, tokenizer, write_oft
-
     from cachekit.teachers import OftTeacher
     from cachekit.teachers.oft import OFT_7B
+    from tests._upstream import UP_OFT, tokenizer, write_oft
 
     cfg = OFT_7B if size == "7b" else UP_OFT
     teacher = OftTeacher(cfg, name="random", tokenizer=tokenizer())
@@ -82,8 +82,18 @@ def write_random_oft(d: Path, size: str, seed: int = 0) -> dict[str, Any]:
     state = {}
     with torch.no_grad():
         for k, v in model.state_dict().items():
-            if k.endswith(("norm.weight", "layernorm.weight", "norm1.weight", "norm2.weight", "layer_norm1.weight", "layer_norm2.weight",
-                           "ffn.0.weight", "norm_final.weight")):
+            if k.endswith(
+                (
+                    "norm.weight",
+                    "layernorm.weight",
+                    "norm1.weight",
+                    "norm2.weight",
+                    "layer_norm1.weight",
+                    "layer_norm2.weight",
+                    "ffn.0.weight",
+                    "norm_final.weight",
+                )
+            ):
                 t = torch.ones(v.shape, device=device)
             elif k.endswith("gamma"):
                 t = torch.full(v.shape, 1e-5, device=device)
@@ -93,7 +103,11 @@ def write_random_oft(d: Path, size: str, seed: int = 0) -> dict[str, Any]:
     del model
     t0 = time.perf_counter()
     write_oft(state, d, cfg, shards=4 if size == "7b" else 2)
-    return {"size": size, "parameters": sum(v.numel() for v in state.values()), "write_seconds": round(time.perf_counter() - t0, 1)}
+    return {
+        "size": size,
+        "parameters": sum(v.numel() for v in state.values()),
+        "write_seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 def forward_only(cache: str, teacher_dir: str, out: str) -> int:
@@ -129,10 +143,19 @@ def forward_only(cache: str, teacher_dir: str, out: str) -> int:
                 fwd += dt
                 rows += len(next(iter(batch.values())))
     peak = torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else None
-    Path(out).write_text(json.dumps({"load_seconds": round(load, 2), "load_peak_rss_mib": round(rss), "forward_seconds": round(fwd, 3),
-                                     "first_batch_seconds": round(first or 0, 3), "rows": rows,
-                                     "forward_rows_per_s": round(rows / max(fwd, 1e-9), 2),
-                                     "peak_gpu_gib": None if peak is None else round(peak, 2)}))
+    Path(out).write_text(
+        json.dumps(
+            {
+                "load_seconds": round(load, 2),
+                "load_peak_rss_mib": round(rss),
+                "forward_seconds": round(fwd, 3),
+                "first_batch_seconds": round(first or 0, 3),
+                "rows": rows,
+                "forward_rows_per_s": round(rows / max(fwd, 1e-9), 2),
+                "peak_gpu_gib": None if peak is None else round(peak, 2),
+            }
+        )
+    )
     return 0
 
 
@@ -142,7 +165,16 @@ def oft_random_step(out: Path, size: str, episodes: str, batch_size: int, log: P
 
     d = out / f"oft-{size}-upstream"
     result: dict[str, Any] = {"checkpoint": write_random_oft(d, size)}
-    common = ["--dataset", str(out / "toy"), "--teacher", str(d), "--batch-size", str(batch_size), "--episodes", episodes]
+    common = [
+        "--dataset",
+        str(out / "toy"),
+        "--teacher",
+        str(d),
+        "--batch-size",
+        str(batch_size),
+        "--episodes",
+        episodes,
+    ]
     ok = True
     for label in ("first", "second"):
         path = out / f"oft-{size}-{label}.zarr"
@@ -154,14 +186,23 @@ def oft_random_step(out: Path, size: str, episodes: str, batch_size: int, log: P
         entry: dict[str, Any] = {"exit": proc.returncode, "wall_seconds": round(wall, 1)}
         m = re.search(r"built (\d+) rows in ([\d.]+)s", proc.stdout + proc.stderr)
         if m:
-            entry.update(rows=int(m.group(1)), loop_seconds=float(m.group(2)), rows_per_s=round(int(m.group(1)) / float(m.group(2)), 2))
+            entry.update(
+                rows=int(m.group(1)),
+                loop_seconds=float(m.group(2)),
+                rows_per_s=round(int(m.group(1)) / float(m.group(2)), 2),
+            )
         ok &= proc.returncode == 0
         result[label] = entry
     if ok:
-        result["bitwise_across_processes"] = run(cachekit("diff", str(out / f"oft-{size}-first.zarr"), str(out / f"oft-{size}-second.zarr")), log)[0] == 0
+        result["bitwise_across_processes"] = (
+            run(cachekit("diff", str(out / f"oft-{size}-first.zarr"), str(out / f"oft-{size}-second.zarr")), log)[0]
+            == 0
+        )
         ok &= result["bitwise_across_processes"]
         timing = out / f"oft-{size}-forward.json"
-        rc, _ = run([sys.executable, __file__, "--forward-only", str(out / f"oft-{size}-first.zarr"), str(d), str(timing)], log)
+        rc, _ = run(
+            [sys.executable, __file__, "--forward-only", str(out / f"oft-{size}-first.zarr"), str(d), str(timing)], log
+        )
         ok &= rc == 0
         if rc == 0:
             fo = json.loads(timing.read_text())
@@ -169,7 +210,9 @@ def oft_random_step(out: Path, size: str, episodes: str, batch_size: int, log: P
             loop = result["first"].get("loop_seconds")
             if loop:
                 result["build_loop_over_forward"] = round(loop / fo["forward_seconds"], 3)
-            result["build_wall_over_load_plus_forward"] = round(result["first"]["wall_seconds"] / (fo["load_seconds"] + fo["forward_seconds"]), 3)
+            result["build_wall_over_load_plus_forward"] = round(
+                result["first"]["wall_seconds"] / (fo["load_seconds"] + fo["forward_seconds"]), 3
+            )
     return ok, result
 
 
@@ -183,9 +226,20 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=8, help="teacher batch size (default 8)")
     p.add_argument("--oft-random", choices=["auto", "7b", "tiny", "none"], default="auto",
                    help="step 6: random-weights OFT at 7B shape (auto: 7b on a GPU, tiny on a CPU; none: skip)")
-    p.add_argument("--oft-episodes", default="0-1", help="toy episodes step 6 builds (default 0-1: enough batches to time, minutes at 7B)")
-    p.add_argument("--prune", help="also time the pruning importance pass on this config (oft-7b, cogact-7b; toy-oft on a CPU)")
-    p.add_argument("--prune-calib", type=int, default=512, help="calibration rows of the prune timing (default 512, the prune default)")
+    p.add_argument(
+        "--oft-episodes",
+        default="0-1",
+        help="toy episodes step 6 builds (default 0-1: enough batches to time, minutes at 7B)",
+    )
+    p.add_argument(
+        "--prune", help="also time the pruning importance pass on this config (oft-7b, cogact-7b; toy-oft on a CPU)"
+    )
+    p.add_argument(
+        "--prune-calib",
+        type=int,
+        default=512,
+        help="calibration rows of the prune timing (default 512, the prune default)",
+    )
     a = p.parse_args()
 
     out = Path(a.out)
@@ -207,8 +261,19 @@ def main() -> int:
         builds = {
             "first": cachekit("build", *common, "--out", str(out / f"{name}-first.zarr")),
             "second": cachekit("build", *common, "--out", str(out / f"{name}-second.zarr")),
-            f"torchrun-{ranks}": [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(ranks),
-                                  "-m", "cachekit", "build", *common, "--out", str(out / f"{name}-torchrun-{ranks}.zarr")],
+            f"torchrun-{ranks}": [
+                sys.executable,
+                "-m",
+                "torch.distributed.run",
+                "--nproc-per-node",
+                str(ranks),
+                "-m",
+                "cachekit",
+                "build",
+                *common,
+                "--out",
+                str(out / f"{name}-torchrun-{ranks}.zarr"),
+            ],
         }
         for label, cmd in builds.items():
             rc, secs = run(cmd, log)
@@ -221,7 +286,9 @@ def main() -> int:
                 if entry["rows"]:
                     entry["rows_per_s"] = round(entry["rows"] / secs, 1)
                 if label != "first":
-                    entry["identical_to_first"] = run(cachekit("diff", str(out / f"{name}-first.zarr"), str(path)), log)[0] == 0
+                    entry["identical_to_first"] = (
+                        run(cachekit("diff", str(out / f"{name}-first.zarr"), str(path)), log)[0] == 0
+                    )
                     ok &= entry["identical_to_first"]
             ok &= rc == 0
             result["builds"][label] = entry
@@ -247,19 +314,43 @@ def main() -> int:
 
 
 def prune_timing(a: argparse.Namespace, out: Path, summary: dict[str, Any], log: Path) -> bool:
-    """Step 7: tools/bench/prune.py on ``--prune`` (random weights on the device), one round; its JSON lines into the summary."""
+    """Step 7: tools/bench/prune.py on ``--prune`` (random weights on the device), one round; its JSON lines into the
+    summary."""
     bench = Path(__file__).resolve().parent / "bench" / "prune.py"
     episodes = str(max(2, -(-a.prune_calib // 12)))  # ~16 rows per toy episode; a margin for short ones
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    cmd = [sys.executable, str(bench), "--config", a.prune, "--device", device, "--calib", str(a.prune_calib), "--rounds", "1",
-           "--repeats", "1", "--episodes", episodes, "--batch-size", str(a.batch_size), "--workdir", str(out / "prune-bench")]
+    cmd = [
+        sys.executable,
+        str(bench),
+        "--config",
+        a.prune,
+        "--device",
+        device,
+        "--calib",
+        str(a.prune_calib),
+        "--rounds",
+        "1",
+        "--repeats",
+        "1",
+        "--episodes",
+        episodes,
+        "--batch-size",
+        str(a.batch_size),
+        "--workdir",
+        str(out / "prune-bench"),
+    ]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
     lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
-    summary["prune"] = {"config": a.prune, "exit": proc.returncode, "seconds": round(time.perf_counter() - t0, 1), "runs": lines,
-                        "ratio": next((x.split(": ", 1)[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None)}
+    summary["prune"] = {
+        "config": a.prune,
+        "exit": proc.returncode,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "runs": lines,
+        "ratio": next((x.split(": ", 1)[1] for x in proc.stdout.splitlines() if x.startswith("importance /")), None),
+    }
     return proc.returncode == 0
 
 

@@ -31,14 +31,19 @@ def random_policy(config: Any, family: str, device: str) -> Any:
     from cachekit.teachers.prismatic import _rebuild_rotary
 
     cls = OftTeacher if family == "oft" else CogactTeacher
-    teacher = cls(config, name=f"{family}-{'student' if config.llm.layers else 'dense'}", tokenizer=cls.preset_tokenizer(config),
-                  device=device, materialize=True)
+    teacher = cls(
+        config,
+        name=f"{family}-{'student' if config.llm.layers else 'dense'}",
+        tokenizer=cls.preset_tokenizer(config),
+        device=device,
+        materialize=True,
+    )
     model = teacher.build_model("meta").to_empty(device=device)
     g = torch.Generator(device=device).manual_seed(0)
     with torch.no_grad():
         for p in model.parameters():
             p.normal_(0.0, 0.02, generator=g)
-        for name, b in model.named_buffers():
+        for _name, b in model.named_buffers():
             if b.is_floating_point():
                 b.zero_()
     _rebuild_rotary(model, torch.device(device))
@@ -79,9 +84,16 @@ def main() -> int:
             t0 = time.perf_counter()
             teacher = random_policy(cfg, family, device)
             m = measure(teacher, device=device, passes=passes, repeats=repeats, warmup=10 if cuda else 1)
-            rows.append({"nominal": ratio, "backbone_params": backbone_params(cfg.llm), "latency_ms": round(m.latency_ms, 3),
-                         "median_ms": round(m.median_ms, 3), "peak_memory_gib": round(m.peak_memory_mb / 1024, 3),
-                         "seconds": round(time.perf_counter() - t0, 1)})
+            rows.append(
+                {
+                    "nominal": ratio,
+                    "backbone_params": backbone_params(cfg.llm),
+                    "latency_ms": round(m.latency_ms, 3),
+                    "median_ms": round(m.median_ms, 3),
+                    "peak_memory_gib": round(m.peak_memory_mb / 1024, 3),
+                    "seconds": round(time.perf_counter() - t0, 1),
+                }
+            )
             del teacher
             if cuda:
                 torch.cuda.empty_cache()

@@ -67,7 +67,9 @@ def batch(s, n: int) -> dict[str, torch.Tensor]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="directory for summary.json")
-    p.add_argument("--size", choices=["7b", "toy"], default="7b", help="7b (the check) or toy (a CPU rehearsal, seconds)")
+    p.add_argument(
+        "--size", choices=["7b", "toy"], default="7b", help="7b (the check) or toy (a CPU rehearsal, seconds)"
+    )
     p.add_argument("--ratio", type=float, default=0.7, help="nominal pruning ratio (default 0.7)")
     p.add_argument("--batch-size", type=int, default=8, help="rows per step (default 8)")
     p.add_argument("--steps", type=int, default=6, help="steps timed after the first (default 6)")
@@ -111,10 +113,20 @@ def main() -> int:
         times.append(time.perf_counter() - t)
         losses.append(float(res["loss"].detach()))
     summary = {
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu", "size": a.size, "ratio": a.ratio,
-        "batch_size": a.batch_size, "lora_rank": a.lora_rank, "dtype": s.config.dtype, "params_total": total,
-        "params_trainable": trainable, "trainable_tensors": len(names), "setup_s": setup_s, "first_step_s": times[0],
-        "step_s": times[1:], "median_step_s": statistics.median(times[1:]) if a.steps else None, "losses": losses,
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "size": a.size,
+        "ratio": a.ratio,
+        "batch_size": a.batch_size,
+        "lora_rank": a.lora_rank,
+        "dtype": s.config.dtype,
+        "params_total": total,
+        "params_trainable": trainable,
+        "trainable_tensors": len(names),
+        "setup_s": setup_s,
+        "first_step_s": times[0],
+        "step_s": times[1:],
+        "median_step_s": statistics.median(times[1:]) if a.steps else None,
+        "losses": losses,
         "max_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     }
     if device.type == "cuda":

@@ -32,7 +32,16 @@ def main() -> None:
         os.chdir(tmp)  # relative paths, so the example carries no machine-specific directory
         try:
             make_toy_dataset("toy", episodes=2, seed=0)
-            build(BuildOptions(dataset="toy", teacher="synthetic-cogact", out="cache.zarr", shard_rows=16, num_workers=0, progress=False))
+            build(
+                BuildOptions(
+                    dataset="toy",
+                    teacher="synthetic-cogact",
+                    out="cache.zarr",
+                    shard_rows=16,
+                    num_workers=0,
+                    progress=False,
+                )
+            )
             manifest = json.loads(Path("cache.zarr/zarr.json").read_text())["attributes"]["cachekit"]
         finally:
             os.chdir(cwd)

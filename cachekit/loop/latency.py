@@ -13,7 +13,8 @@ disturbed by other work on the machine). Memory: on CUDA the peak of
 process's memory growth from loading the weights to the end of the passes (weights plus
 activations at their peak): the peak resident set (``VmHWM``, reset through
 ``/proc/self/clear_refs`` after freed heap is returned with ``malloc_trim``) minus the resident set
-before the weights load. Parameters: the language backbone's, embeddings and LM head included -- what width pruning shrinks and what effective reduction counts.
+before the weights load. Parameters: the language backbone's, embeddings and LM head included -- what width pruning
+shrinks and what effective reduction counts.
 """
 
 from __future__ import annotations
@@ -103,10 +104,20 @@ def _inputs(teacher: Any, batch: int) -> dict[str, Any]:
         teacher.proprio_normalizer = ActionNormalizer((-1.0,) * 8, (1.0,) * 8, (True,) * 8)
     rng = np.random.default_rng(0)
     S = teacher.config.image_size
-    rows = [observation_row({"image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
-                             "wrist_image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
-                             "state": rng.uniform(-1, 1, 8).astype(np.float32)},
-                            TASKS[i % len(TASKS)], i % len(TASKS), teacher.config.action_horizon, 0) for i in range(batch)]
+    rows = [
+        observation_row(
+            {
+                "image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
+                "wrist_image": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
+                "state": rng.uniform(-1, 1, 8).astype(np.float32),
+            },
+            TASKS[i % len(TASKS)],
+            i % len(TASKS),
+            teacher.config.action_horizon,
+            0,
+        )
+        for i in range(batch)
+    ]
     return query_batch(teacher, rows)
 
 
@@ -115,13 +126,19 @@ def measure(model: Any, *, batch: int = 1, device: str = "cpu", passes: int = 10
     """Latency, peak memory and backbone parameters of one model (see the module docstring).
 
     ``model``: a checkpoint directory, or a teacher adapter whose model is already on ``device``
-    (e.g. 7B-shaped random weights, see ``tools/gpu_latency.py``). ``threads``: torch's intra-op CPU threads for the measurement (None: torch's default).
+    (e.g. 7B-shaped random weights, see ``tools/gpu_latency.py``). ``threads``: torch's intra-op CPU threads for the
+    measurement (None: torch's default).
     """
     import torch
 
     from ..teachers.families import load_checkpoint
 
-    for name, value, least in (("--batch", batch, 1), ("--passes", passes, 1), ("--repeats", repeats, 1), ("--warmup", warmup, 0)):
+    for name, value, least in (
+        ("--batch", batch, 1),
+        ("--passes", passes, 1),
+        ("--repeats", repeats, 1),
+        ("--warmup", warmup, 0),
+    ):
         if int(value) != value or value < least:
             raise ConfigError(f"{name} must be an integer >= {least}, got {value!r}")
     if device not in ("cpu", "cuda"):
@@ -135,7 +152,8 @@ def measure(model: Any, *, batch: int = 1, device: str = "cpu", passes: int = 10
         torch.set_num_threads(int(threads))
     from ..teachers import PrismaticTeacher
 
-    teacher = model if isinstance(model, PrismaticTeacher) else load_checkpoint(model, device=device)  # imports, shape checks
+    # imports, shape checks
+    teacher = model if isinstance(model, PrismaticTeacher) else load_checkpoint(model, device=device)
     inputs = _inputs(teacher, int(batch))
     rss0 = _release_and_reset_peak() if not cuda else 0
     net = teacher.model  # weights load here, outside the timing
@@ -152,8 +170,17 @@ def measure(model: Any, *, batch: int = 1, device: str = "cpu", passes: int = 10
             teacher.forward(inputs)  # returns host tensors: the device is synchronized each query
         means.append((time.perf_counter() - t0) / int(passes) * 1e3)
     peak = torch.cuda.max_memory_allocated() if cuda else max(_status_bytes("VmHWM") - rss0, 0)
-    out = ModelLatency(model=str(getattr(model, "name", model)), family=teacher.family, device=device, batch=int(batch), latency_ms=min(means),
-                       median_ms=float(np.median(means)), max_ms=max(means), peak_memory_mb=peak / 2**20, backbone_params=int(params))
+    out = ModelLatency(
+        model=str(getattr(model, "name", model)),
+        family=teacher.family,
+        device=device,
+        batch=int(batch),
+        latency_ms=min(means),
+        median_ms=float(np.median(means)),
+        max_ms=max(means),
+        peak_memory_mb=peak / 2**20,
+        backbone_params=int(params),
+    )
     del teacher, net, inputs
     gc.collect()
     if cuda:
@@ -167,7 +194,9 @@ def bench_latency(model: str, *, teacher: str | None = None, batch: int = 1, dev
     in its own process, so that their memory growths do not overlap)."""
     from ..teachers.families import load_checkpoint
 
-    kw = dict(batch=batch, device=device, passes=passes, repeats=repeats, warmup=warmup, threads=threads)
+    kw: dict[str, Any] = dict(
+        batch=batch, device=device, passes=passes, repeats=repeats, warmup=warmup, threads=threads
+    )
     if teacher is not None:  # configs only (no weights): refuse a mismatch before measuring anything
         fam_s, fam_t = load_checkpoint(model, device="cpu").family, load_checkpoint(teacher, device="cpu").family
         if fam_s != fam_t:
@@ -192,9 +221,15 @@ def format_latency(r: LatencyReport) -> str:
     rows = [("model", r.student)] + ([("teacher", r.teacher)] if r.teacher else [])
     lines = [f"{'':8} {'latency ms':>10} {'median':>8} {'max':>8} {'peak MiB':>9} {'backbone params':>16}  path"]
     for label, m in rows:
-        lines.append(f"{label:8} {m.latency_ms:10.3f} {m.median_ms:8.3f} {m.max_ms:8.3f} {m.peak_memory_mb:9.1f} {m.backbone_params:16,d}  {m.model}")
+        lines.append(
+            f"{label:8} {m.latency_ms:10.3f} {m.median_ms:8.3f} {m.max_ms:8.3f} {m.peak_memory_mb:9.1f} "
+            f"{m.backbone_params:16,d}  {m.model}"
+        )
     s = r.student
     lines.append(f"{s.family}, batch {s.batch}, {s.device}: minimum over repeated batches of queries after warm-up")
-    if r.teacher:
-        lines.append(f"speedup (teacher / model latency): {r.speedup:.3f}x; backbone params retained: {100 * r.retained_params:.1f}%")
+    if r.teacher and r.retained_params is not None:
+        lines.append(
+            f"speedup (teacher / model latency): {r.speedup:.3f}x; backbone params retained: "
+            f"{100 * r.retained_params:.1f}%"
+        )
     return "\n".join(lines)

@@ -29,8 +29,10 @@ from ..errors import ConfigError
 __all__ = ["LiberoWorld", "libero_state"]
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-_NEEDS = ("LIBERO rollouts need hf-libero with its scene assets (libero/libero/assets, fetched from a hub on first use) "
-          "and an offscreen OpenGL (MUJOCO_GL=egl); ")
+_NEEDS = (
+    "LIBERO rollouts need hf-libero with its scene assets (libero/libero/assets, fetched from a hub on first use) "
+    "and an offscreen OpenGL (MUJOCO_GL=egl); "
+)
 
 
 def _quat2axisangle(q: np.ndarray) -> np.ndarray:
@@ -73,7 +75,8 @@ class LiberoWorld:
         self._key: tuple[int, int] | None = None
 
     def reset(self, seed: int, initial_state: int, variant: int) -> dict[str, np.ndarray]:
-        """Task ``initial_state % n_tasks`` at LIBERO init state ``initial_state // n_tasks``, simulator seed ``variant``."""
+        """Task ``initial_state % n_tasks`` at LIBERO init state ``initial_state // n_tasks``, simulator seed
+        ``variant``."""
         task_id, init_id = initial_state % self.n_tasks, initial_state // self.n_tasks
         if self._key != (task_id, init_id):
             if self.env is not None:

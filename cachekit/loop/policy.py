@@ -35,7 +35,17 @@ import numpy as np
 
 from ..errors import ConfigError, TeacherError
 
-__all__ = ["EXPERT", "ExpertPolicy", "ModelPolicy", "Policy", "load_policy", "load_statistics", "observation_row", "query_batch", "unnormalize"]
+__all__ = [
+    "EXPERT",
+    "ExpertPolicy",
+    "ModelPolicy",
+    "Policy",
+    "load_policy",
+    "load_statistics",
+    "observation_row",
+    "query_batch",
+    "unnormalize",
+]
 
 #: ``--model`` value naming the toy world's scripted expert.
 EXPERT = "expert"
@@ -130,12 +140,13 @@ class ModelPolicy:
         return self._queue.popleft()
 
 
-def load_statistics(teacher: Any, stats: str | None) -> str:
+def load_statistics(teacher: Any, stats: str | None, storage_options: dict[str, Any] | None = None) -> str:
     """Bind ``teacher``'s action (and proprio) normalization; returns where the statistics came from.
 
     ``stats``: a cache location (its manifest's resolved normalization: exactly what the model was
-    built or trained with), a LeRobot dataset root (lerobot's stats, bound as a build binds them), or
-    None: the model directory's ``dataset_statistics.json`` (upstream layout, one key).
+    built or trained with; ``storage_options`` open it), a LeRobot dataset root (lerobot's stats,
+    bound as a build binds them), or None: the model directory's ``dataset_statistics.json``
+    (upstream layout, one key).
     """
     from ..teachers import ActionNormalizer
 
@@ -143,8 +154,10 @@ def load_statistics(teacher: Any, stats: str | None) -> str:
         ckpt = getattr(teacher, "checkpoint", None)
         path = Path(ckpt) / "dataset_statistics.json" if ckpt is not None else None
         if path is None or not path.is_file():
-            raise ConfigError(f"model {teacher.name} has no dataset_statistics.json: pass --stats CACHE (the cache it was "
-                              "built or trained on) or --stats DATASET (a LeRobot root) for its action normalization")
+            raise ConfigError(
+                f"model {teacher.name} has no dataset_statistics.json: pass --stats CACHE (the cache it was "
+                "built or trained on) or --stats DATASET (a LeRobot root) for its action normalization"
+            )
         return _upstream_statistics(teacher, path)
     if (Path(stats) / "meta" / "info.json").is_file():
         from ..source import open_source
@@ -153,7 +166,7 @@ def load_statistics(teacher: Any, stats: str | None) -> str:
         return f"dataset {stats}"
     from ..reader import CacheReader
 
-    pre = CacheReader(stats).manifest.provenance.preprocessing
+    pre = CacheReader(stats, storage_options=storage_options).manifest.provenance.preprocessing
     for key in ("actions", *(["proprio"] if hasattr(teacher, "proprio_normalizer") else [])):
         spec = pre.get(key)
         if not isinstance(spec, dict) or spec.get("kind") != "bounds_q99":
@@ -175,25 +188,41 @@ def _upstream_statistics(teacher: Any, path: Path) -> str:
     except (OSError, json.JSONDecodeError) as e:
         raise ConfigError(f"{path}: not readable JSON ({e})") from None
     if not isinstance(raw, dict) or len(raw) != 1:
-        raise ConfigError(f"{path}: expected one dataset key, found {sorted(raw) if isinstance(raw, dict) else type(raw).__name__}; "
-                          "pass --stats instead")
+        raise ConfigError(
+            f"{path}: expected one dataset key, found {sorted(raw) if isinstance(raw, dict) else type(raw).__name__}; "
+            "pass --stats instead"
+        )
     ((key, entry),) = raw.items()
     try:
         act = entry["action"]
         A = len(act["q01"])
-        teacher.normalizer = ActionNormalizer(tuple(act["q01"]), tuple(act["q99"]), tuple(act.get("mask", [True] * (A - 1) + [False])))
+        teacher.normalizer = ActionNormalizer(
+            tuple(act["q01"]), tuple(act["q99"]), tuple(act.get("mask", [True] * (A - 1) + [False]))
+        )
         if hasattr(teacher, "proprio_normalizer"):
             pro = entry["proprio"]
-            teacher.proprio_normalizer = ActionNormalizer(tuple(pro["q01"]), tuple(pro["q99"]), tuple([True] * len(pro["q01"])))
+            teacher.proprio_normalizer = ActionNormalizer(
+                tuple(pro["q01"]), tuple(pro["q99"]), tuple([True] * len(pro["q01"]))
+            )
     except (KeyError, TypeError) as e:
-        raise ConfigError(f"{path}: entry {key!r} lacks {e} (needs action q01/q99 and, for OFT, proprio q01/q99)") from None
+        raise ConfigError(
+            f"{path}: entry {key!r} lacks {e} (needs action q01/q99 and, for OFT, proprio q01/q99)"
+        ) from None
     return f"{path} [{key}]"
 
 
-def load_policy(model: str, *, stats: str | None = None, execute: int | None = None, device: str | None = None) -> Policy:
+def load_policy(
+    model: str,
+    *,
+    stats: str | None = None,
+    execute: int | None = None,
+    device: str | None = None,
+    storage_options: dict[str, Any] | None = None,
+) -> Policy:
     """``expert`` or a model directory (any checkpoint ``load_teacher`` accepts) as a deployable :class:`Policy`.
 
-    ``execute``: steps of each chunk run open loop before the next query (default: the whole chunk).
+    ``execute``: steps of each chunk run open loop before the next query (default: the whole chunk);
+    ``storage_options`` open a ``stats`` cache given by URL (see :func:`load_statistics`).
     """
     if model == EXPERT:
         return ExpertPolicy()
@@ -205,7 +234,7 @@ def load_policy(model: str, *, stats: str | None = None, execute: int | None = N
     teacher = load_checkpoint(model, device=device)
     if not isinstance(teacher, PrismaticTeacher):
         raise TeacherError(f"--model {model}: not a transformer policy")
-    load_statistics(teacher, stats)
+    load_statistics(teacher, stats, storage_options)
     H = teacher.config.action_horizon
     steps = H if execute is None else int(execute)
     if not 1 <= steps <= H:

@@ -30,7 +30,16 @@ from ..errors import ConfigError
 from ..files import atomic_write
 from .policy import Policy
 
-__all__ = ["ENVS", "Outcome", "RolloutReport", "initial_state_seed", "make_env", "read_outcomes", "rollout", "write_outcomes"]
+__all__ = [
+    "ENVS",
+    "Outcome",
+    "RolloutReport",
+    "initial_state_seed",
+    "make_env",
+    "read_outcomes",
+    "rollout",
+    "write_outcomes",
+]
 
 #: Worlds ``--env`` accepts: the embedded toy world, and LIBERO suites through lerobot's env (see :mod:`.libero`).
 ENVS = ("toy", "libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
@@ -147,10 +156,14 @@ def rollout(policy: Policy, *, env: str = "toy", episodes: int = 50, variants: i
         raise ConfigError(f"--max-steps must be positive, got {max_steps!r}")
     from tqdm import tqdm
 
-    report = RolloutReport(model=policy.name, env=env, seed=int(seed), episodes=int(episodes), variants=int(variants), max_steps=cap)
+    report = RolloutReport(
+        model=policy.name, env=env, seed=int(seed), episodes=int(episodes), variants=int(variants), max_steps=cap
+    )
     t_all = time.perf_counter()
     total = int(episodes) * int(variants)
-    with tqdm(total=total, unit="ep", desc=f"rollout {Path(policy.name).name}", disable=not progress, leave=False) as bar:
+    with tqdm(
+        total=total, unit="ep", desc=f"rollout {Path(policy.name).name}", disable=not progress, leave=False
+    ) as bar:
         for i in range(int(episodes)):
             env_seed = initial_state_seed(seed, i)
             for v in range(int(variants)):
@@ -161,8 +174,18 @@ def rollout(policy: Policy, *, env: str = "toy", episodes: int = 50, variants: i
                 while steps < cap and not success:
                     obs, success = world.step(policy.act(world.env, obs, steps))
                     steps += 1
-                report.outcomes.append(Outcome(episode=len(report.outcomes), initial_state=i, variant=v, task=world.task,
-                                               seed=env_seed, success=bool(success), steps=steps, wall_s=round(time.perf_counter() - t0, 4)))
+                report.outcomes.append(
+                    Outcome(
+                        episode=len(report.outcomes),
+                        initial_state=i,
+                        variant=v,
+                        task=world.task,
+                        seed=env_seed,
+                        success=bool(success),
+                        steps=steps,
+                        wall_s=round(time.perf_counter() - t0, 4),
+                    )
+                )
                 bar.update(1)
                 bar.set_postfix(success=f"{report.success_rate:.0%}")
     report.wall_s = round(time.perf_counter() - t_all, 3)
@@ -195,10 +218,23 @@ def read_outcomes(path: str | Path) -> list[Outcome]:
             rows = json.loads(path.read_text())["outcomes"]
         else:
             rows = list(csv.DictReader(io.StringIO(path.read_text())))
-        out = [Outcome(episode=int(r["episode"]), initial_state=int(r["initial_state"]), variant=int(r["variant"]), task=str(r["task"]),
-                       seed=int(r["seed"]), success=_flag(r["success"]), steps=int(r["steps"]), wall_s=float(r["wall_s"])) for r in rows]
+        out = [
+            Outcome(
+                episode=int(r["episode"]),
+                initial_state=int(r["initial_state"]),
+                variant=int(r["variant"]),
+                task=str(r["task"]),
+                seed=int(r["seed"]),
+                success=_flag(r["success"]),
+                steps=int(r["steps"]),
+                wall_s=float(r["wall_s"]),
+            )
+            for r in rows
+        ]
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ConfigError(f"{path}: not an outcomes file written by cachekit rollout ({type(e).__name__}: {e})") from None
+        raise ConfigError(
+            f"{path}: not an outcomes file written by cachekit rollout ({type(e).__name__}: {e})"
+        ) from None
     if not out:
         raise ConfigError(f"{path}: holds no episodes")
     return out

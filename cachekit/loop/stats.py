@@ -79,22 +79,35 @@ class PairedStats:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-able form, with the rates, the difference, the chosen p and its stars."""
-        return {**asdict(self), "rate_a": self.rate_a, "rate_b": self.rate_b, "diff_points": self.diff_points, "p": self.p,
-                "stars": stars(self.p), "test": "clustered t-test" if self.p_clustered is not None else "McNemar exact"}
+        return {
+            **asdict(self),
+            "rate_a": self.rate_a,
+            "rate_b": self.rate_b,
+            "diff_points": self.diff_points,
+            "p": self.p,
+            "stars": stars(self.p),
+            "test": "clustered t-test" if self.p_clustered is not None else "McNemar exact",
+        }
 
 
 def _check_paired(a: list[Outcome], b: list[Outcome], name_a: str, name_b: str) -> None:
     if len(a) != len(b):
-        raise ConfigError(f"{name_a} and {name_b} do not pair: {len(a)} vs {len(b)} episodes (roll both out with the same "
-                          "--episodes, --variants and --seed)")
+        raise ConfigError(
+            f"{name_a} and {name_b} do not pair: {len(a)} vs {len(b)} episodes (roll both out with the same "
+            "--episodes, --variants and --seed)"
+        )
     for x, y in zip(a, b, strict=True):
         if x.key() != y.key():
-            raise ConfigError(f"{name_a} and {name_b} do not pair: episode {x.episode} is initial state {x.initial_state} "
-                              f"variant {x.variant} (seed {x.seed}, {x.task!r}) in A but initial state {y.initial_state} "
-                              f"variant {y.variant} (seed {y.seed}, {y.task!r}) in B")
+            raise ConfigError(
+                f"{name_a} and {name_b} do not pair: episode {x.episode} is initial state {x.initial_state} "
+                f"variant {x.variant} (seed {x.seed}, {x.task!r}) in A but initial state {y.initial_state} "
+                f"variant {y.variant} (seed {y.seed}, {y.task!r}) in B"
+            )
 
 
-def compare(a: list[Outcome], b: list[Outcome], *, clustered: bool = False, name_a: str = "A", name_b: str = "B") -> PairedStats:
+def compare(
+    a: list[Outcome], b: list[Outcome], *, clustered: bool = False, name_a: str = "A", name_b: str = "B"
+) -> PairedStats:
     """Paired comparison of two lists of outcomes (see the module docstring); refuses lists that do not pair."""
     from scipy import stats as st
 
@@ -105,8 +118,16 @@ def compare(a: list[Outcome], b: list[Outcome], *, clustered: bool = False, name
     only_b = sum(y.success and not x.success for x, y in zip(a, b, strict=True))
     n = only_a + only_b
     p_mc = float(st.binomtest(only_a, n, 0.5, alternative="two-sided").pvalue) if n else 1.0
-    out = dict(a=name_a, b=name_b, episodes=len(a), success_a=sum(x.success for x in a), success_b=sum(y.success for y in b),
-               only_a=only_a, only_b=only_b, p_mcnemar=p_mc)
+    out: dict[str, Any] = dict(
+        a=name_a,
+        b=name_b,
+        episodes=len(a),
+        success_a=sum(x.success for x in a),
+        success_b=sum(y.success for y in b),
+        only_a=only_a,
+        only_b=only_b,
+        p_mcnemar=p_mc,
+    )
     if clustered:
         groups: dict[int, list[float]] = defaultdict(list)
         for x, y in zip(a, b, strict=True):
@@ -136,7 +157,7 @@ def format_stats(s: PairedStats) -> str:
              f"B {s.b}: {s.success_b}/{s.episodes} = {100 * s.rate_b:.1f}%",
              f"B - A: {s.diff_points:+.1f} points; discordant pairs: {s.only_a} only A, {s.only_b} only B",
              f"McNemar exact (two-sided): p = {s.p_mcnemar:.4g} {stars(s.p_mcnemar)}".rstrip()]
-    if s.p_clustered is not None:
+    if s.p_clustered is not None and s.clusters is not None:
         lines.append(f"clustered t-test over {s.clusters} initial states: mean difference {s.mean_cluster_diff:+.3f}, "
                      f"t = {s.t:.4g}, df = {s.clusters - 1}, p = {s.p_clustered:.4g} {stars(s.p_clustered)}".rstrip())
     return "\n".join(lines)

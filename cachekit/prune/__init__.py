@@ -12,9 +12,31 @@
 from __future__ import annotations
 
 from .student import (
-    PRUNING_FILE, BlockKept, Calibration, ParamCounts, PruningRecord, TeacherRef, drop_blocks, read_pruning, save_student, slice_width,
-    student_config, teacher_digest_of,
+    PRUNING_FILE,
+    BlockKept,
+    Calibration,
+    ParamCounts,
+    PruningRecord,
+    TeacherRef,
+    drop_blocks,
+    read_pruning,
+    save_student,
+    slice_width,
+    student_config,
+    teacher_digest_of,
 )
 
-__all__ = ["PRUNING_FILE", "BlockKept", "Calibration", "ParamCounts", "PruningRecord", "TeacherRef", "drop_blocks", "read_pruning",
-           "save_student", "slice_width", "student_config", "teacher_digest_of"]
+__all__ = [
+    "PRUNING_FILE",
+    "BlockKept",
+    "Calibration",
+    "ParamCounts",
+    "PruningRecord",
+    "TeacherRef",
+    "drop_blocks",
+    "read_pruning",
+    "save_student",
+    "slice_width",
+    "student_config",
+    "teacher_digest_of",
+]

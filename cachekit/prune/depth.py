@@ -27,7 +27,7 @@ would need k calibration passes; it is left out on purpose (one shot, as width p
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 
@@ -48,7 +48,9 @@ def linear_cka(x: torch.Tensor, y: torch.Tensor) -> float:
     return float((y.T @ x).pow(2).sum() / ((x.T @ x).norm() * (y.T @ y).norm()))
 
 
-def _cka_from_stats(n: int, sx: torch.Tensor, sy: torch.Tensor, gxx: torch.Tensor, gyy: torch.Tensor, gyx: torch.Tensor) -> float:
+def _cka_from_stats(
+    n: int, sx: torch.Tensor, sy: torch.Tensor, gxx: torch.Tensor, gyy: torch.Tensor, gyx: torch.Tensor
+) -> float:
     mx, my = sx.double().cpu() / n, sy.double().cpu() / n
     cxx = gxx.double().cpu() - n * torch.outer(mx, mx)
     cyy = gyy.double().cpu() - n * torch.outer(my, my)
@@ -56,7 +58,9 @@ def _cka_from_stats(n: int, sx: torch.Tensor, sy: torch.Tensor, gxx: torch.Tenso
     return float(cyx.pow(2).sum() / (cxx.norm() * cyy.norm()))
 
 
-def block_cka(teacher: PrismaticTeacher, data: CacheDataset, *, batch_size: int = 8, progress: bool = False) -> list[float]:
+def block_cka(
+    teacher: PrismaticTeacher, data: CacheDataset, *, batch_size: int = 8, progress: bool = False
+) -> list[float]:
     """CKA(input, output) of every decoder block over the calibration rows (see the module docstring)."""
     from tqdm import tqdm
 
@@ -64,14 +68,17 @@ def block_cka(teacher: PrismaticTeacher, data: CacheDataset, *, batch_size: int 
     layers = model.language_model.model.layers
     L, D = len(layers), teacher.config.llm.hidden_size
     dev = next(model.parameters()).device
-    reps: list[torch.Tensor | None] = [None] * (L + 1)  # full (B, L, D) streams of this batch: input of 0, outputs of 0..L-1
+    # full (B, L, D) streams of this batch: input of 0, outputs of 0..L-1 (every hook has run after a forward)
+    reps: list[torch.Tensor | None] = [None] * (L + 1)
 
     def keep(k: int):
         def hook(_m, args, output=None):  # pre-hook (args) for the input of block 0, forward hook (output) otherwise
             reps[k] = (args[0] if output is None else output).detach()
         return hook
 
-    handles = [layers[0].register_forward_pre_hook(keep(0))] + [layer.register_forward_hook(keep(i + 1)) for i, layer in enumerate(layers)]
+    handles = [layers[0].register_forward_pre_hook(keep(0))] + [
+        layer.register_forward_hook(keep(i + 1)) for i, layer in enumerate(layers)
+    ]
     sums = torch.zeros(L + 1, D, device=dev)
     grams = [torch.zeros(D, D, device=dev) for _ in range(L + 1)]
     cross = [torch.zeros(D, D, device=dev) for _ in range(L)]
@@ -81,7 +88,7 @@ def block_cka(teacher: PrismaticTeacher, data: CacheDataset, *, batch_size: int 
             for start in tqdm(range(0, len(data), batch_size), desc="block CKA", unit="batch", disable=not progress):
                 _, seq = teacher.hidden_states(data.fetch(list(range(start, min(len(data), start + batch_size)))))
                 idx = seq.targets[..., None].expand(-1, -1, D)
-                xs = [r.gather(1, idx).reshape(-1, D).float() for r in reps]
+                xs = [cast(torch.Tensor, r).gather(1, idx).reshape(-1, D).float() for r in reps]
                 n += xs[0].shape[0]
                 for k, x in enumerate(xs):
                     sums[k] += x.sum(0)
@@ -102,7 +109,9 @@ def choose_blocks(llm: LlmConfig, similarity: Sequence[float], target: float) ->
     red = depth_reductions(llm, order)
     k = min(range(len(red)), key=lambda j: (abs(red[j] - target), j))
     if k == 0:
-        raise ConfigError(f"--target-reduction {target}: removing one block already reduces the backbone by {red[1]:.1%}, "
-                          "farther from the target than removing none")
+        raise ConfigError(
+            f"--target-reduction {target}: removing one block already reduces the backbone by {red[1]:.1%}, "
+            "farther from the target than removing none"
+        )
     removed = order[:k]
     return removed, [i for i in range(llm.num_hidden_layers) if i not in removed], red[k]

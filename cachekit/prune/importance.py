@@ -43,8 +43,17 @@ if TYPE_CHECKING:
     from ..dataset import CacheDataset
     from ..teachers.prismatic import PrismaticTeacher
 
-__all__ = ["ACTION_BINS", "CRITERIA", "DATA_CRITERIA", "BlockScores", "action_token_ids", "check_criterion", "criterion_arrays", "group_scores",
-           "select_kept"]
+__all__ = [
+    "ACTION_BINS",
+    "CRITERIA",
+    "DATA_CRITERIA",
+    "BlockScores",
+    "action_token_ids",
+    "check_criterion",
+    "criterion_arrays",
+    "group_scores",
+    "select_kept",
+]
 
 CRITERIA = ("action-taylor", "ce-taylor", "magnitude", "random")
 #: Criteria that read calibration rows from a cache.
@@ -65,7 +74,8 @@ class BlockScores:
 
 
 def criterion_arrays(teacher: PrismaticTeacher, criterion: str) -> list[str]:
-    """The cache arrays a criterion reads: the teacher's ``inputs/*`` and ``targets/actions`` (none for magnitude, random)."""
+    """The cache arrays a criterion reads: the teacher's ``inputs/*`` and ``targets/actions`` (none for magnitude,
+    random)."""
     if criterion not in DATA_CRITERIA:
         return []
     return [a.name for a in teacher.spec.arrays if a.name.startswith("inputs/")] + ["targets/actions"]
@@ -75,7 +85,11 @@ def action_token_ids(actions: torch.Tensor | np.ndarray, vocab_size: int) -> tor
     """OpenVLA's ``ActionTokenizer``: clip to [-1, 1], ``np.digitize`` against 256 edges ``linspace(-1, 1, 256)``
     (bin 1 .. 256), token id = ``vocab_size - bin`` -- the last 256 ids of the base vocabulary (31744 .. 31999 for
     Llama-2's 32000). ``vocab_size`` is the tokenizer's base vocabulary (``tokenizer.vocab_size``)."""
-    a = np.clip(np.asarray(actions.detach().cpu().float() if isinstance(actions, torch.Tensor) else actions, np.float32), -1.0, 1.0)
+    a = np.clip(
+        np.asarray(actions.detach().cpu().float() if isinstance(actions, torch.Tensor) else actions, np.float32),
+        -1.0,
+        1.0,
+    )
     bins = np.digitize(a, np.linspace(-1.0, 1.0, ACTION_BINS))
     return torch.from_numpy((vocab_size - bins).astype(np.int64))
 
@@ -94,27 +108,36 @@ def check_criterion(teacher: PrismaticTeacher, criterion: str) -> None:
         raise ConfigError(f"unknown --criterion {criterion!r} (choose from {', '.join(CRITERIA)})")
     if criterion == "ce-taylor":
         if teacher.family != "oft":
-            raise ConfigError(f"--criterion ce-taylor is defined for the OFT family (an LM head over OpenVLA's action tokens); "
-                              f"teacher {teacher.name} is {teacher.family}: use action-taylor")
+            raise ConfigError(
+                f"--criterion ce-taylor is defined for the OFT family (an LM head over OpenVLA's action tokens); "
+                f"teacher {teacher.name} is {teacher.family}: use action-taylor"
+            )
         V = teacher.tokenizer.vocab_size
         if V < ACTION_BINS or V > teacher.config.llm.vocab_size:
-            raise ConfigError(f"--criterion ce-taylor needs a tokenizer of at least {ACTION_BINS} base tokens (OpenVLA's action "
-                              f"tokens are its last {ACTION_BINS} ids); teacher {teacher.name}'s has {V}")
+            raise ConfigError(
+                f"--criterion ce-taylor needs a tokenizer of at least {ACTION_BINS} base tokens (OpenVLA's action "
+                f"tokens are its last {ACTION_BINS} ids); teacher {teacher.name}'s has {V}"
+            )
 
 
-def _loss_fn(teacher: PrismaticTeacher, criterion: str, seed: int, draws: int) -> Callable[[Mapping[str, torch.Tensor]], torch.Tensor]:
+def _loss_fn(
+    teacher: PrismaticTeacher, criterion: str, seed: int, draws: int
+) -> Callable[[Mapping[str, torch.Tensor]], torch.Tensor]:
     check_criterion(teacher, criterion)
     if criterion == "ce-taylor":
         return functools.partial(_oft_ce_loss, teacher)
     if teacher.family == "cogact":
         gen = torch.Generator().manual_seed(seed)
-        return lambda b: teacher.loss(b, generator=gen, repeats=draws)
-    return teacher.loss
+        return lambda b: teacher.loss(b, generator=gen, repeats=draws)  # type: ignore[attr-defined]  # CogactTeacher's
+    return teacher.loss  # type: ignore[attr-defined]  # each family defines its loss: OftTeacher, CogactTeacher
 
 
 def _accumulate(acc: BlockScores, kind: str, nkv: int, p: torch.Tensor) -> None:
     """Post-accumulate-grad hook: fold ``|w * g|`` of weight ``p`` into its block's group sums, free the gradient."""
-    c = (p.detach().float() * p.grad.float()).abs()
+    g = p.grad
+    if g is None:  # (a post-accumulate-grad hook runs once the gradient is there)
+        return
+    c = (p.detach().float() * g.float()).abs()
     if kind in ("q", "kv"):  # rows of head group j are contiguous: j * rows_per_group ..
         acc.groups += c.reshape(nkv, -1).sum(1)
     elif kind == "o":
@@ -141,18 +164,26 @@ def _taylor(teacher: PrismaticTeacher, loss_fn: Callable[..., torch.Tensor], dat
     try:
         for i in blocks:
             w = widths[i]
-            out[i] = BlockScores(i, torch.zeros(w.num_key_value_heads, device=dev), torch.zeros(w.intermediate_size, device=dev))
+            out[i] = BlockScores(
+                i, torch.zeros(w.num_key_value_heads, device=dev), torch.zeros(w.intermediate_size, device=dev)
+            )
             for name, kind in _PROJ:
                 p = layers[i].get_submodule(name).weight
                 p.requires_grad_(True)
-                hooks.append(p.register_post_accumulate_grad_hook(functools.partial(_accumulate, out[i], kind, w.num_key_value_heads)))
+                hooks.append(
+                    p.register_post_accumulate_grad_hook(
+                        functools.partial(_accumulate, out[i], kind, w.num_key_value_heads)
+                    )
+                )
         n = len(data)
         with torch.enable_grad():
             for start in tqdm(range(0, n, batch_size), desc="importance", unit="batch", disable=not progress):
                 batch = data.fetch(list(range(start, min(n, start + batch_size))))
                 loss = loss_fn(batch)
                 if not torch.isfinite(loss):
-                    raise TeacherError(f"the calibration loss is {loss.item()} on rows {start}..{min(n, start + batch_size) - 1}")
+                    raise TeacherError(
+                        f"the calibration loss is {loss.item()} on rows {start}..{min(n, start + batch_size) - 1}"
+                    )
                 loss.backward()
     finally:
         for h in hooks:
@@ -211,5 +242,12 @@ def select_kept(teacher: PrismaticTeacher, scores: Mapping[int, BlockScores], af
             kv, ch = _top(scores[i].groups, a.num_key_value_heads), _top(scores[i].channels, a.intermediate_size)
         else:
             kv, ch = list(range(w.num_key_value_heads)), list(range(w.intermediate_size))
-        out.append(BlockKept(block=i, kept_heads=[h for j in kv for h in range(j * g, (j + 1) * g)], kept_kv_heads=kv, kept_channels=ch))
+        out.append(
+            BlockKept(
+                block=i,
+                kept_heads=[h for j in kv for h in range(j * g, (j + 1) * g)],
+                kept_kv_heads=kv,
+                kept_channels=ch,
+            )
+        )
     return out

@@ -44,8 +44,10 @@ def kept_count(n: int, ratio: float) -> int:
 def prunable_blocks(num_blocks: int) -> list[int]:
     """The blocks pruning may touch: all but the first and the last (an error when there are none)."""
     if num_blocks < 3:
-        raise ConfigError(f"the backbone has {num_blocks} decoder blocks: pruning never touches the first and the last, "
-                          "so there is nothing to prune (use a preset with more blocks, e.g. toy-oft)")
+        raise ConfigError(
+            f"the backbone has {num_blocks} decoder blocks: pruning never touches the first and the last, "
+            "so there is nothing to prune (use a preset with more blocks, e.g. toy-oft)"
+        )
     return list(range(1, num_blocks - 1))
 
 
@@ -56,7 +58,8 @@ def block_params(llm: LlmConfig, w: LayerWidth) -> int:
 
 
 def backbone_params(llm: LlmConfig, widths: Sequence[LayerWidth] | None = None) -> int:
-    """Parameters of the language backbone: embeddings + blocks (``widths``, default the config's) + final norm + LM head."""
+    """Parameters of the language backbone: embeddings + blocks (``widths``, default the config's) + final norm + LM
+    head."""
     ws = llm.widths() if widths is None else widths
     return 2 * llm.vocab_size * llm.hidden_size + llm.hidden_size + sum(block_params(llm, w) for w in ws)
 
@@ -71,7 +74,9 @@ def plan_width(llm: LlmConfig, ratio: float) -> tuple[LayerWidth, ...]:
         w = ws[i]
         g = w.num_attention_heads // w.num_key_value_heads
         kv = kept_count(w.num_key_value_heads, ratio)
-        ws[i] = LayerWidth(num_attention_heads=kv * g, num_key_value_heads=kv, intermediate_size=kept_count(w.intermediate_size, ratio))
+        ws[i] = LayerWidth(
+            num_attention_heads=kv * g, num_key_value_heads=kv, intermediate_size=kept_count(w.intermediate_size, ratio)
+        )
     return tuple(ws)
 
 
@@ -79,10 +84,21 @@ def width_plan_report(llm: LlmConfig, ratio: float) -> dict[str, Any]:
     """The plan of one nominal ratio: kept counts per block, parameters before and after, effective reduction."""
     ws = plan_width(llm, ratio)
     before, after = backbone_params(llm), backbone_params(llm, ws)
-    return {"nominal_ratio": ratio, "vocab_size": llm.vocab_size,
-            "kept": [{"block": i, "heads": w.num_attention_heads, "kv_heads": w.num_key_value_heads, "channels": w.intermediate_size}
-                     for i, w in enumerate(ws)],
-            "params": {"backbone_before": before, "backbone_after": after}, "effective_reduction": 1.0 - after / before}
+    return {
+        "nominal_ratio": ratio,
+        "vocab_size": llm.vocab_size,
+        "kept": [
+            {
+                "block": i,
+                "heads": w.num_attention_heads,
+                "kv_heads": w.num_key_value_heads,
+                "channels": w.intermediate_size,
+            }
+            for i, w in enumerate(ws)
+        ],
+        "params": {"backbone_before": before, "backbone_after": after},
+        "effective_reduction": 1.0 - after / before,
+    }
 
 
 def format_width_table(plans: Sequence[dict[str, Any]]) -> str:

@@ -25,7 +25,7 @@ import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -51,7 +51,9 @@ class TeacherRef(_Model):
 
     name: str = Field(description="Teacher name or checkpoint path, as given to prune.")
     family: str = Field(description="Teacher family ('oft', 'cogact').")
-    weights_digest: str = Field(description="xxh3-128 of the teacher's safetensors bytes (what a cache's provenance records).")
+    weights_digest: str = Field(
+        description="xxh3-128 of the teacher's safetensors bytes (what a cache's provenance records)."
+    )
     config_digest: str = Field(description="Digest of the teacher's resolved config JSON.")
 
 
@@ -92,7 +94,9 @@ class PruningRecord(_Model):
     target_reduction: float | None = Field(description="Depth: the effective reduction asked for.")
     teacher: TeacherRef
     calibration: Calibration | None = Field(description="None for criteria that read no data (magnitude, random).")
-    blocks: list[BlockKept] | None = Field(None, description="Width: every block of the pruned model, first and last unchanged.")
+    blocks: list[BlockKept] | None = Field(
+        None, description="Width: every block of the pruned model, first and last unchanged."
+    )
     kept_blocks: list[int] | None = Field(None, description="Depth: the pruned model's blocks that remain, in order.")
     block_cka: list[float] | None = Field(None, description="Depth: linear CKA between each block's input and output.")
     params: ParamCounts
@@ -152,7 +156,7 @@ def _head_rows(heads: Sequence[int], hd: int) -> torch.Tensor:
     return (torch.as_tensor(list(heads), dtype=torch.long)[:, None] * hd + torch.arange(hd)[None]).reshape(-1)
 
 
-def slice_width(lm: nn.Module, llm: LlmConfig, blocks: Sequence[BlockKept]) -> None:
+def slice_width(lm: Any, llm: LlmConfig, blocks: Sequence[BlockKept]) -> None:  # lm: a LlamaForCausalLM
     """Keep, in each decoder block of ``lm`` (a ``LlamaForCausalLM`` of config ``llm``), the heads and channels
     ``blocks`` lists: q/o rows/columns of the kept query heads, k/v rows of the kept KV heads, gate/up rows and
     down columns of the kept channels. In place; the dense weights are freed."""
@@ -162,16 +166,31 @@ def slice_width(lm: nn.Module, llm: LlmConfig, blocks: Sequence[BlockKept]) -> N
         if attn.q_proj.bias is not None or mlp.gate_proj.bias is not None:
             raise TeacherError("pruning supports bias-free Llama projections only")
         if len(b.kept_heads) * w.num_key_value_heads != len(b.kept_kv_heads) * w.num_attention_heads:
-            raise TeacherError(f"block {b.block}: kept heads must be whole KV groups of {w.num_attention_heads // w.num_key_value_heads}")
-        q, kv, ch = _head_rows(b.kept_heads, hd), _head_rows(b.kept_kv_heads, hd), torch.as_tensor(b.kept_channels, dtype=torch.long)
-        attn.q_proj, attn.k_proj, attn.v_proj = _rows(attn.q_proj.weight, q), _rows(attn.k_proj.weight, kv), _rows(attn.v_proj.weight, kv)
+            raise TeacherError(
+                f"block {b.block}: kept heads must be whole KV groups of "
+                f"{w.num_attention_heads // w.num_key_value_heads}"
+            )
+        q, kv, ch = (
+            _head_rows(b.kept_heads, hd),
+            _head_rows(b.kept_kv_heads, hd),
+            torch.as_tensor(b.kept_channels, dtype=torch.long),
+        )
+        attn.q_proj, attn.k_proj, attn.v_proj = (
+            _rows(attn.q_proj.weight, q),
+            _rows(attn.k_proj.weight, kv),
+            _rows(attn.v_proj.weight, kv),
+        )
         attn.o_proj = _cols(attn.o_proj.weight, q)
         attn.num_key_value_groups = len(b.kept_heads) // len(b.kept_kv_heads)
-        mlp.gate_proj, mlp.up_proj, mlp.down_proj = _rows(mlp.gate_proj.weight, ch), _rows(mlp.up_proj.weight, ch), _cols(mlp.down_proj.weight, ch)
+        mlp.gate_proj, mlp.up_proj, mlp.down_proj = (
+            _rows(mlp.gate_proj.weight, ch),
+            _rows(mlp.up_proj.weight, ch),
+            _cols(mlp.down_proj.weight, ch),
+        )
         mlp.intermediate_size = len(b.kept_channels)
 
 
-def drop_blocks(lm: nn.Module, kept: Sequence[int]) -> None:
+def drop_blocks(lm: Any, kept: Sequence[int]) -> None:  # lm: a LlamaForCausalLM
     """Keep only decoder blocks ``kept`` (in order) of ``lm``; the others are freed."""
     layers = lm.model.layers
     lm.model.layers = nn.ModuleList([layers[i] for i in kept])
@@ -180,14 +199,19 @@ def drop_blocks(lm: nn.Module, kept: Sequence[int]) -> None:
     lm.config.num_hidden_layers = len(kept)
 
 
-def student_config(config: PrismaticConfig, *, blocks: Sequence[BlockKept] | None = None, kept_blocks: Sequence[int] | None = None) -> PrismaticConfig:
+def student_config(
+    config: PrismaticConfig, *, blocks: Sequence[BlockKept] | None = None, kept_blocks: Sequence[int] | None = None
+) -> PrismaticConfig:
     """The teacher's config with the student's widths (``blocks``) or remaining blocks (``kept_blocks``)."""
     from ..teachers.prismatic import LayerWidth
 
     llm = config.llm
     if blocks is not None:
-        layers = tuple(LayerWidth(num_attention_heads=len(b.kept_heads), num_key_value_heads=len(b.kept_kv_heads),
-                                  intermediate_size=len(b.kept_channels)) for b in blocks)
+        layers: tuple[LayerWidth, ...] | None = tuple(
+            LayerWidth(num_attention_heads=len(b.kept_heads), num_key_value_heads=len(b.kept_kv_heads),
+                       intermediate_size=len(b.kept_channels))
+            for b in blocks
+        )
         dense = llm.widths()
         llm = llm.model_copy(update={"layers": None if layers == dense and llm.layers is None else layers})
     if kept_blocks is not None:

@@ -10,7 +10,16 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["OBJECTIVES", "RecoverConfig", "Recovery", "RecoveryLoss", "evaluate", "lambda_at", "recover", "teacher_digest_of"]
+__all__ = [
+    "OBJECTIVES",
+    "RecoverConfig",
+    "Recovery",
+    "RecoveryLoss",
+    "evaluate",
+    "lambda_at",
+    "recover",
+    "teacher_digest_of",
+]
 
 
 def __getattr__(name: str) -> Any:  # torch, peft and transformers load only when used

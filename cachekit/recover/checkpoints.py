@@ -34,7 +34,7 @@ import random
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -42,7 +42,15 @@ import torch
 from ..errors import ConfigError
 from ..files import atomic_write
 
-__all__ = ["latest_checkpoint", "load_checkpoint", "rng_state", "save_checkpoint", "save_final", "set_rng_state", "write_json"]
+__all__ = [
+    "latest_checkpoint",
+    "load_checkpoint",
+    "rng_state",
+    "save_checkpoint",
+    "save_final",
+    "set_rng_state",
+    "write_json",
+]
 
 CKPT_DIR = "checkpoints"
 
@@ -54,9 +62,13 @@ def write_json(path: Path, obj: Any) -> None:
 
 def rng_state() -> dict[str, Any]:
     """torch (CPU and CUDA), numpy and Python RNG states, in types ``torch.load(weights_only=True)`` reads."""
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    out: dict[str, Any] = {"torch": torch.get_rng_state(), "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss],
-                           "python": random.getstate()}
+    # the legacy tuple (legacy=True, the default); its stub also admits the dict form
+    kind, keys, pos, has_gauss, gauss = cast(tuple[str, np.ndarray, int, int, float], np.random.get_state())
+    out: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss],
+        "python": random.getstate(),
+    }
     if torch.cuda.is_available():
         out["cuda"] = torch.cuda.get_rng_state_all()
     return out
@@ -72,8 +84,15 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def save_checkpoint(run: Path, step: int, epoch: int, trainable: dict[str, torch.Tensor], optimizer: Any, scheduler: Any,
-                    loader_state: dict[str, Any]) -> Path:
+def save_checkpoint(
+    run: Path,
+    step: int,
+    epoch: int,
+    trainable: dict[str, torch.Tensor],
+    optimizer: Any,
+    scheduler: Any,
+    loader_state: dict[str, Any],
+) -> Path:
     """Write ``RUN/checkpoints/step-NNNNNNNN`` whole (temp dir + rename) and remove older checkpoints."""
     from safetensors.torch import save_file
 
@@ -82,7 +101,9 @@ def save_checkpoint(run: Path, step: int, epoch: int, trainable: dict[str, torch
     final = root / f"step-{step:08d}"
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
     save_file(trainable, str(tmp / "trainable.safetensors"))
-    torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rng_state()}, tmp / "state.pt")
+    torch.save(
+        {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": rng_state()}, tmp / "state.pt"
+    )
     write_json(tmp / "loader.json", loader_state)
     write_json(tmp / "meta.json", {"step": step, "epoch": epoch})
     if final.exists():
@@ -101,7 +122,8 @@ def latest_checkpoint(run: Path) -> Path | None:
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint's parts: ``trainable`` (name -> tensor), ``state`` (optimizer, scheduler, rng), ``loader``, ``meta``."""
+    """A checkpoint's parts: ``trainable`` (name -> tensor), ``state`` (optimizer, scheduler, rng), ``loader``,
+    ``meta``."""
     from safetensors.torch import load_file
 
     try:
@@ -133,7 +155,11 @@ def save_final(student: Any, peft_model: Any | None, out: Path, *, merge: bool, 
                 for f in ("adapter_config.json", "adapter_model.safetensors"):
                     shutil.move(str(ad / f), str(tmp / f))
                 shutil.rmtree(ad, ignore_errors=True)
-        keep = {f: (tmp / f).read_bytes() for f in ("adapter_config.json", "adapter_model.safetensors") if (tmp / f).exists()}
+        keep = {
+            f: (tmp / f).read_bytes()
+            for f in ("adapter_config.json", "adapter_model.safetensors")
+            if (tmp / f).exists()
+        }
         for f in keep:
             (tmp / f).unlink()
         save_teacher(student, tmp)

@@ -40,16 +40,23 @@ class RecoverConfig(BaseModel):
     ramp_steps: int = Field(0, description="Steps of the linear ramp of lambda from 0.")
     batch_size: int = Field(8, description="Rows per step per rank (OpenVLA-OFT's per-GPU batch is 8).")
     lr: float = Field(5e-4, description="AdamW learning rate (upstream OFT's LoRA rate).")
-    lr_decay_step: int | None = Field(None, description="Step after which the rate drops 10x (upstream OFT: 100k); None: constant.")
+    lr_decay_step: int | None = Field(
+        None, description="Step after which the rate drops 10x (upstream OFT: 100k); None: constant."
+    )
     weight_decay: float = Field(0.01, description="AdamW weight decay (torch's default, as upstream OFT).")
     lora_rank: int = Field(32, description="LoRA rank (paper: 32).")
     lora_alpha: int = Field(16, description="LoRA alpha (paper: 16).")
     full_finetune: bool = Field(False, description="Train every weight instead of LoRA adapters.")
-    head: Literal["train", "freeze"] | None = Field(None, description="Train or freeze the action head; None: the family default.")
+    head: Literal["train", "freeze"] | None = Field(
+        None, description="Train or freeze the action head; None: the family default."
+    )
     seed: int = Field(0, description="Seed of the data order, the LoRA init and CogACT's per-row diffusion draws.")
     num_workers: int = Field(0, description="CacheLoader worker processes per rank.")
-    cpu_threads: int = Field(1, description="torch intra-op threads when training on the CPU (1: as the build; on shared cores "
-                                            "more threads were 10x slower, and a resume is bitwise only with the same count).")
+    cpu_threads: int = Field(
+        1,
+        description="torch intra-op threads when training on the CPU (1: as the build; on shared cores "
+        "more threads can be slower (docs/performance.md), and a resume is bitwise only with the same count).",
+    )
     save_every: int = Field(0, description="Checkpoint every N steps (0: only at the end).")
     merge: bool = Field(False, description="Merge LoRA into the final student's weights.")
     progress: bool = Field(True, description="Show a progress bar (rank 0).")

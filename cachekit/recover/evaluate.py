@@ -51,14 +51,22 @@ class _Errors:
 
     def report(self) -> dict[str, Any]:
         n = max(self.n, 1)
-        return {"action_l1": float(self.abs_units.sum() / (n * self.abs.size)), "action_mse": float(self.sq_units.sum() / (n * self.abs.size)),
-                "action_l1_normalized": float(self.abs.sum() / (n * self.abs.size)),
-                "action_mse_normalized": float(self.sq.sum() / (n * self.abs.size)),
-                "per_dim_l1": (self.abs_units / n).tolist(), "per_dim_mse": (self.sq_units / n).tolist(), "steps": self.n}
+        return {
+            "action_l1": float(self.abs_units.sum() / (n * self.abs.size)),
+            "action_mse": float(self.sq_units.sum() / (n * self.abs.size)),
+            "action_l1_normalized": float(self.abs.sum() / (n * self.abs.size)),
+            "action_mse_normalized": float(self.sq.sum() / (n * self.abs.size)),
+            "per_dim_l1": (self.abs_units / n).tolist(),
+            "per_dim_mse": (self.sq_units / n).tolist(),
+            "steps": self.n,
+        }
 
 
-def evaluate(cache: str, model: str, *, batch_size: int = 8, seed: int = 0) -> dict[str, Any]:
-    """Metrics of ``model`` (a checkpoint directory) on every row of ``cache``; see the module docstring."""
+def evaluate(cache: str, model: str, *, batch_size: int = 8, seed: int = 0,
+             storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Metrics of ``model`` (a checkpoint directory) on every row of ``cache``; see the module docstring.
+
+    ``storage_options`` open the cache (fsspec's for ``s3://``, cachekit's for ``http(s)://``)."""
     from ..dataset import CacheDataset
     from ..loader import CacheLoader
     from ..teachers import ActionNormalizer
@@ -68,7 +76,7 @@ def evaluate(cache: str, model: str, *, batch_size: int = 8, seed: int = 0) -> d
     if batch_size <= 0:
         raise ConfigError(f"--batch-size must be > 0, got {batch_size}")
     student = load_student(model, "sft")
-    probe = CacheDataset(cache, arrays=["targets/"])
+    probe = CacheDataset(cache, arrays=["targets/"], storage_options=storage_options)
     manifest = probe.reader.manifest
     check_fit(student, manifest, objective="sft+kd", student_dir=model, location=cache, same_teacher=False)
     names = {a.name for a in manifest.arrays}
@@ -78,7 +86,9 @@ def evaluate(cache: str, model: str, *, batch_size: int = 8, seed: int = 0) -> d
     if acts.get("kind") != "bounds_q99":
         raise ConfigError(f"the cache {cache} records no bounds_q99 action statistics: cannot report dataset units")
     norm = ActionNormalizer(tuple(acts["q01"]), tuple(acts["q99"]), tuple(acts["mask"]))
-    ds = CacheDataset(cache, arrays=["inputs/", "targets/", "teacher/hidden", "teacher/actions"])
+    ds = CacheDataset(
+        cache, arrays=["inputs/", "targets/", "teacher/hidden", "teacher/actions"], storage_options=storage_options
+    )
     loader = CacheLoader(ds, batch_size, shuffle=False)
     objective = RecoveryLoss(student, distill=False, seed=seed)
     student.model.eval()
@@ -105,16 +115,32 @@ def evaluate(cache: str, model: str, *, batch_size: int = 8, seed: int = 0) -> d
             between.add(pred, teacher, keep, norm.inverse)
             rows += n
             del batch
-    return {"cache": cache, "cache_fingerprint": manifest.fingerprint, "model": model, "family": student.family, "rows": rows,
-            "teacher": manifest.provenance.teacher.name, "action_loss": loss_sum / max(rows, 1), "hidden_mse": hidden_sum / max(rows, 1),
-            "model_vs_targets": mine.report(), "teacher_vs_targets": theirs.report(), "model_vs_teacher": between.report()}
+    return {
+        "cache": cache,
+        "cache_fingerprint": manifest.fingerprint,
+        "model": model,
+        "family": student.family,
+        "rows": rows,
+        "teacher": manifest.provenance.teacher.name,
+        "action_loss": loss_sum / max(rows, 1),
+        "hidden_mse": hidden_sum / max(rows, 1),
+        "model_vs_targets": mine.report(),
+        "teacher_vs_targets": theirs.report(),
+        "model_vs_teacher": between.report(),
+    }
 
 
 def format_eval(rep: dict[str, Any]) -> str:
     """The report as a few readable lines."""
-    lines = [f"eval of {rep['model']} on {rep['cache']} ({rep['rows']} rows, {rep['family']}; teacher {rep['teacher']})",
-             f"  action loss {rep['action_loss']:.6f}   hidden-state MSE to the teacher {rep['hidden_mse']:.6f}"]
-    for key, what in (("model_vs_targets", "model  "), ("teacher_vs_targets", "teacher"), ("model_vs_teacher", "model vs teacher")):
+    lines = [
+        f"eval of {rep['model']} on {rep['cache']} ({rep['rows']} rows, {rep['family']}; teacher {rep['teacher']})",
+        f"  action loss {rep['action_loss']:.6f}   hidden-state MSE to the teacher {rep['hidden_mse']:.6f}",
+    ]
+    for key, what in (
+        ("model_vs_targets", "model  "),
+        ("teacher_vs_targets", "teacher"),
+        ("model_vs_teacher", "model vs teacher"),
+    ):
         r = rep[key]
         dims = " ".join(f"{v:.4g}" for v in r["per_dim_l1"])
         lines.append(f"  {what}: L1 {r['action_l1']:.6g} MSE {r['action_mse']:.6g} (dataset units; normalized L1 "

@@ -19,7 +19,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -27,6 +27,9 @@ import xxhash
 from torch import nn
 
 from ..errors import ConfigError
+
+if TYPE_CHECKING:
+    from ..teachers.cogact import ActionModel
 
 __all__ = ["OBJECTIVES", "RecoveryLoss", "diffusion_loss", "kd_loss", "lambda_at", "l1_action_loss", "step_row_seeds"]
 
@@ -55,20 +58,25 @@ def l1_action_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def kd_loss(student_hidden: torch.Tensor, teacher_hidden: torch.Tensor) -> torch.Tensor:
     """MSE(H_S, H_T) in float32 (the cached bfloat16 targets are widened exactly)."""
     if student_hidden.shape != teacher_hidden.shape:
-        raise ConfigError(f"student hidden states {tuple(student_hidden.shape)} do not match the cache's teacher/hidden "
-                          f"{tuple(teacher_hidden.shape)}")
+        raise ConfigError(
+            f"student hidden states {tuple(student_hidden.shape)} do not match the cache's teacher/hidden "
+            f"{tuple(teacher_hidden.shape)}"
+        )
     return ((student_hidden.float() - teacher_hidden.to(student_hidden.device).float()) ** 2).mean()
 
 
 def step_row_seeds(batch: Mapping[str, torch.Tensor], seed: int, step: int) -> list[int]:
-    """One seed per row: xxh3-64 of (``seed``, ``step``) as the base of CogACT's :func:`row_seeds` over the row's inputs."""
+    """One seed per row: xxh3-64 of (``seed``, ``step``) as the base of CogACT's :func:`row_seeds` over the row's
+    inputs."""
     from ..teachers.cogact import row_seeds
 
     base = xxhash.xxh3_64_intdigest(np.array([seed, step], "<i8").tobytes()) & (2**63 - 1)
     return row_seeds(batch, base)
 
 
-def diffusion_loss(action_model: nn.Module, x0: torch.Tensor, cond: torch.Tensor, seeds: Sequence[int]) -> torch.Tensor:
+def diffusion_loss(
+    action_model: ActionModel, x0: torch.Tensor, cond: torch.Tensor, seeds: Sequence[int]
+) -> torch.Tensor:
     """CogACT's noise-prediction MSE, each row's (timestep, noise, dropout) drawn from ``Generator(seeds[i])``.
 
     Per row the draws come in :meth:`ActionModel.loss`'s order (timestep, noise, dropout), so a batch of
@@ -109,6 +117,7 @@ class RecoveryLoss(nn.Module):
         self.family: str = student.family
         self.distill = distill
         self.seed = int(seed)
+        self._student: Any
         object.__setattr__(self, "_student", student)  # the adapter, not a submodule
 
     def student_outputs(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -124,7 +133,7 @@ class RecoveryLoss(nn.Module):
             return l1_action_loss(self.policy.action_head.predict_action(hidden), target)
         return diffusion_loss(self.policy.action_model, target, hidden, step_row_seeds(batch, self.seed, step))
 
-    def forward(self, batch: Mapping[str, torch.Tensor], lam: float, step: int) -> dict[str, torch.Tensor | None]:  # type: ignore[override]
+    def forward(self, batch: Mapping[str, torch.Tensor], lam: float, step: int) -> dict[str, torch.Tensor | None]:
         hidden = self.student_outputs(batch)
         task = self.task_loss(batch, hidden, step)
         if not self.distill:

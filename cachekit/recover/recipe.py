@@ -16,7 +16,7 @@ import os
 import resource
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +51,12 @@ def _init_distributed() -> tuple[int, int, torch.device]:
 class Recovery:
     """One recovery run: :meth:`setup`, then :meth:`train_step` until done, :meth:`checkpoint`, :meth:`finish`."""
 
-    def __init__(self, config: RecoverConfig, *, log: Callable[[str], None] | None = None):
+    def __init__(self, config: RecoverConfig, *, log: Callable[[str], None] | None = None,
+                 storage_options: dict[str, Any] | None = None):
         self.raw, self.log_line = config, log or (lambda s: None)
+        # the cache's store options stay out of config.json: they may hold credentials, and a resumed
+        # run may reach the same cache another way
+        self.storage_options = storage_options
 
     # -- setup ------------------------------------------------------------------------------------
 
@@ -70,19 +74,27 @@ class Recovery:
             torch.set_num_threads(cfg.cpu_threads)
         distill = cfg.objective == "sft+kd"
         arrays = ["inputs/", "targets/", *(["teacher/hidden"] if distill else [])]
-        probe = CacheDataset(cfg.cache, arrays=["targets/"])  # the manifest, for the fit check
+        # the manifest, for the fit check
+        probe = CacheDataset(cfg.cache, arrays=["targets/"], storage_options=self.storage_options)
         self.manifest = probe.reader.manifest
         check_fit(self.student, self.manifest, objective=cfg.objective, student_dir=cfg.student, location=cfg.cache)
-        self.dataset = CacheDataset(cfg.cache, arrays=arrays)
+        self.dataset = CacheDataset(cfg.cache, arrays=arrays, storage_options=self.storage_options)
         self.run = Path(cfg.out)
         self._prepare_run_dir()
 
+        family, head = cfg.family, cfg.head
+        if family is None or head is None:
+            raise ConfigError("a recovery run needs a resolved config (RecoverConfig.resolve fills family and head)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)  # peft on transformers 5.5
             policy = self.student.model
-            self.peft = None if cfg.full_finetune else apply_lora(policy, cfg.family, rank=cfg.lora_rank, alpha=cfg.lora_alpha, seed=cfg.seed)
+            self.peft = (
+                None
+                if cfg.full_finetune
+                else apply_lora(policy, family, rank=cfg.lora_rank, alpha=cfg.lora_alpha, seed=cfg.seed)
+            )
         self.policy = policy
-        self.trainable = set_trainable(policy, cfg.family, lora=not cfg.full_finetune, head=cfg.head)
+        self.trainable = set_trainable(policy, family, lora=not cfg.full_finetune, head=head)
         if not self.trainable:
             raise ConfigError("nothing to train: --full-finetune is off, no LoRA target matched and the head is frozen")
         policy.train()
@@ -95,12 +107,19 @@ class Recovery:
                               find_unused_parameters=True)  # ViT blocks after the feature layer, the unused LM head...
         params = [p for p in policy.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, [cfg.lr_decay_step] if cfg.lr_decay_step else [], gamma=0.1)
-        self.loader = CacheLoader(self.dataset, cfg.batch_size, seed=cfg.seed, num_workers=cfg.num_workers, drop_last_batch=True)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, [cfg.lr_decay_step] if cfg.lr_decay_step else [], gamma=0.1
+        )
+        self.loader = CacheLoader(
+            self.dataset, cfg.batch_size, seed=cfg.seed, num_workers=cfg.num_workers, drop_last_batch=True
+        )
         if len(self.loader) == 0:
-            raise ConfigError(f"the cache has {len(self.dataset)} rows: not one full batch of {cfg.batch_size} per rank "
-                              f"({self.world} rank(s)); lower --batch-size")
-        self.step, self.epoch, self._iter = 0, 0, None
+            raise ConfigError(
+                f"the cache has {len(self.dataset)} rows: not one full batch of {cfg.batch_size} per rank "
+                f"({self.world} rank(s)); lower --batch-size"
+            )
+        self.step, self.epoch = 0, 0
+        self._iter: Iterator[dict[str, torch.Tensor]] | None = None
         ckpt = latest_checkpoint(self.run) if cfg.resume else None
         if ckpt is not None:
             self._restore(ckpt)
@@ -112,10 +131,14 @@ class Recovery:
         cfg, saved = self.config, self.run / "config.json"
         if saved.is_file():
             if not cfg.resume:
-                raise CacheExistsError(f"run directory {self.run} already holds a run: pass --resume to continue it, or another --out")
+                raise CacheExistsError(
+                    f"run directory {self.run} already holds a run: pass --resume to continue it, or another --out"
+                )
             diffs = config_differences(json.loads(saved.read_text()), cfg)
             if diffs:
-                raise ResumeMismatchError(f"cannot resume {self.run}: its config differs in {len(diffs)} field(s): {'; '.join(diffs)}")
+                raise ResumeMismatchError(
+                    f"cannot resume {self.run}: its config differs in {len(diffs)} field(s): {'; '.join(diffs)}"
+                )
         self._barrier()  # every rank has looked before rank 0 writes
         if self.rank == 0:
             self.run.mkdir(parents=True, exist_ok=True)
@@ -126,7 +149,10 @@ class Recovery:
         got = load_checkpoint(ckpt)
         params = dict(self.policy.named_parameters())
         if set(got["trainable"]) != set(self.trainable):
-            raise ResumeMismatchError(f"checkpoint {ckpt} trains other parameters than this run ({len(got['trainable'])} vs {len(self.trainable)})")
+            raise ResumeMismatchError(
+                f"checkpoint {ckpt} trains other parameters than this run ({len(got['trainable'])} vs "
+                f"{len(self.trainable)})"
+            )
         with torch.no_grad():
             for name, value in got["trainable"].items():
                 params[name].copy_(value)
@@ -164,7 +190,12 @@ class Recovery:
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
-        terms = torch.stack([out[k].detach().float().cpu() if out[k] is not None else torch.tensor(float("nan")) for k in ("loss", "task", "kd")])
+        terms = torch.stack(
+            [
+                out[k].detach().float().cpu() if out[k] is not None else torch.tensor(float("nan"))
+                for k in ("loss", "task", "kd")
+            ]
+        )
         if self.world > 1:
             import torch.distributed as dist
 
@@ -179,8 +210,15 @@ class Recovery:
     def checkpoint(self) -> None:
         """Save the run's state after the current step (rank 0 writes; every rank waits for it)."""
         if self.rank == 0:
-            save_checkpoint(self.run, self.step, self.epoch, trainable_state(self.policy), self.optimizer, self.scheduler,
-                            self.loader.state_dict())
+            save_checkpoint(
+                self.run,
+                self.step,
+                self.epoch,
+                trainable_state(self.policy),
+                self.optimizer,
+                self.scheduler,
+                self.loader.state_dict(),
+            )
         self._barrier()
 
     def write_log(self, record: dict[str, Any]) -> None:
@@ -209,7 +247,13 @@ class Recovery:
         from tqdm import tqdm
 
         cfg = self.config
-        bar = tqdm(total=cfg.steps, initial=self.step, desc="recover", unit="step", disable=not (cfg.progress and self.rank == 0))
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            desc="recover",
+            unit="step",
+            disable=not (cfg.progress and self.rank == 0),
+        )
         last: dict[str, Any] = {}
         try:
             while self.step < cfg.steps:
@@ -218,7 +262,14 @@ class Recovery:
                 terms = self.train_step(batch)
                 dt = time.perf_counter() - t0
                 rows = next(iter(batch.values())).shape[0] * self.world
-                last = {"step": self.step, "epoch": self.epoch, **terms, "rows_per_s": rows / dt, "step_s": dt, **self.memory()}
+                last = {
+                    "step": self.step,
+                    "epoch": self.epoch,
+                    **terms,
+                    "rows_per_s": rows / dt,
+                    "step_s": dt,
+                    **self.memory(),
+                }
                 self.write_log(last)
                 bar.update(1)
                 bar.set_postfix(loss=f"{terms['loss']:.4f}")
@@ -233,11 +284,22 @@ class Recovery:
         """Write the final student and ``recovery.json`` (rank 0); returns the run's summary."""
         cfg, prov = self.config, self.manifest.provenance.teacher
         provenance = {
-            "format": 1, "cache": cfg.cache, "cache_fingerprint": self.manifest.fingerprint,
-            "teacher": {"name": prov.name, "family": prov.family, "weights_digest": prov.weights_digest, "config_digest": prov.config_digest},
+            "format": 1,
+            "cache": cfg.cache,
+            "cache_fingerprint": self.manifest.fingerprint,
+            "teacher": {
+                "name": prov.name,
+                "family": prov.family,
+                "weights_digest": prov.weights_digest,
+                "config_digest": prov.config_digest,
+            },
             "student": {"dir": cfg.student, "teacher_digest": teacher_digest_of(cfg.student)},
-            "pruning": pruning_report(cfg.student), "config": cfg.model_dump(mode="json"), "steps": self.step,
-            "lora": None if cfg.full_finetune else {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "merged": cfg.merge},
+            "pruning": pruning_report(cfg.student),
+            "config": cfg.model_dump(mode="json"),
+            "steps": self.step,
+            "lora": None
+            if cfg.full_finetune
+            else {"rank": cfg.lora_rank, "alpha": cfg.lora_alpha, "merged": cfg.merge},
             "last": last,
         }
         final = self.run / "final"
@@ -249,6 +311,10 @@ class Recovery:
         return {"run": str(self.run), "final": str(final), "steps": self.step, "last": last}
 
 
-def recover(config: RecoverConfig, *, log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run (or resume) a recovery; returns ``{"run", "final", "steps", "last"}`` (the last step's log record)."""
-    return Recovery(config, log=log).setup().train()
+def recover(config: RecoverConfig, *, log: Callable[[str], None] | None = None,
+            storage_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run (or resume) a recovery; returns ``{"run", "final", "steps", "last"}`` (the last step's log record).
+
+    ``storage_options`` open ``config.cache`` (fsspec's for ``s3://``, cachekit's for ``http(s)://``);
+    they are not written to the run directory."""
+    return Recovery(config, log=log, storage_options=storage_options).setup().train()

@@ -22,7 +22,8 @@ PRUNING_FILE = "pruning.json"
 
 
 def teacher_digest_of(directory: str | Path) -> str:
-    """The weights digest of the teacher a student comes from (:func:`cachekit.prune.teacher_digest_of`, the one rule)."""
+    """The weights digest of the teacher a student comes from (:func:`cachekit.prune.teacher_digest_of`, the one
+    rule)."""
     from ..prune import teacher_digest_of as rule
 
     return str(rule(directory))
@@ -41,9 +42,7 @@ def pruning_report(directory: str | Path) -> dict[str, Any] | None:
 
 def load_student(directory: str, objective: str) -> Any:
     """The student adapter (weights load on first use); an objective its family cannot compute is a ConfigError."""
-    from ..teachers import load_teacher
-
-    from ..teachers import PrismaticTeacher
+    from ..teachers import PrismaticTeacher, load_teacher
 
     if (Path(directory) / "adapter_config.json").is_file():
         raise ConfigError(f"student {directory} holds an unmerged LoRA adapter: recover from a merged one "
@@ -57,7 +56,9 @@ def load_student(directory: str, objective: str) -> Any:
     return student
 
 
-def check_fit(student: Any, manifest: Any, *, objective: str, student_dir: str, location: str, same_teacher: bool = True) -> None:
+def check_fit(
+    student: Any, manifest: Any, *, objective: str, student_dir: str, location: str, same_teacher: bool = True
+) -> None:
     """Raise one ConfigError naming every way ``student`` does not fit the cache for ``objective``
     (``same_teacher``: also that it comes from the cache's teacher, by weights digest)."""
     problems = []
@@ -84,7 +85,9 @@ def check_fit(student: Any, manifest: Any, *, objective: str, student_dir: str, 
         if got is None:
             problems.append(f"sft+kd needs teacher states, and the cache {location} has no teacher/hidden")
         elif tuple(got.row_shape) != tuple(want.row_shape):
-            problems.append(f"teacher/hidden is {list(got.row_shape)} per row in the cache, the student's hidden states "
-                            f"are {list(want.row_shape)}")
+            problems.append(
+                f"teacher/hidden is {list(got.row_shape)} per row in the cache, the student's hidden states "
+                f"are {list(want.row_shape)}"
+            )
     if problems:
         raise ConfigError(problems)

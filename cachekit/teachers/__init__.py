@@ -1,4 +1,5 @@
-"""Teacher adapters, by name. ``load_teacher("synthetic-oft")``, ``load_teacher("tiny-oft")`` or a checkpoint directory."""
+"""Teacher adapters, by name. ``load_teacher("synthetic-oft")``, ``load_teacher("tiny-oft")`` or a checkpoint
+directory."""
 
 from __future__ import annotations
 
@@ -6,15 +7,27 @@ from pathlib import Path
 
 from ..errors import TeacherError
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
-from .cogact import CogactTeacher
 from .checkpoint import save_teacher
+from .cogact import CogactTeacher
 from .families import FAMILIES, load_checkpoint
 from .oft import OftTeacher
 from .prismatic import PrismaticTeacher
 from .synthetic import SyntheticTeacher
 
-__all__ = ["FAMILIES", "TEACHERS", "ActionNormalizer", "CogactTeacher", "OftTeacher", "PrismaticTeacher", "SourceRow", "Teacher",
-           "TeacherSpec", "load_checkpoint", "load_teacher", "save_teacher"]
+__all__ = [
+    "FAMILIES",
+    "TEACHERS",
+    "ActionNormalizer",
+    "CogactTeacher",
+    "OftTeacher",
+    "PrismaticTeacher",
+    "SourceRow",
+    "Teacher",
+    "TeacherSpec",
+    "load_checkpoint",
+    "load_teacher",
+    "save_teacher",
+]
 
 #: Built-in teacher names -> constructors. ``tiny-*``: seeded random transformer teachers that run on a
 #: CPU in seconds; ``toy-*``: the same with a 6-block backbone (the demo's teachers, once trained on the toy
@@ -46,12 +59,17 @@ def load_teacher(name_or_dir: str, *, unnorm_key: str | None = None, tokenizer: 
     teacher = _load(name_or_dir, unnorm_key=unnorm_key, tokenizer=tokenizer, ema=ema, device=device)
     if rotate_180 or jpeg_quality is not None:
         if not isinstance(teacher, PrismaticTeacher):
-            raise TeacherError(f"teacher {name_or_dir}: --rotate-180 / --jpeg-quality apply to transformer teachers only")
+            raise TeacherError(
+                f"teacher {name_or_dir}: --rotate-180 / --jpeg-quality apply to transformer teachers only"
+            )
         try:
-            teacher.config = type(teacher.config).model_validate({**teacher.config.model_dump(), "rotate_180": rotate_180,
-                                                                  "jpeg_quality": jpeg_quality})
+            teacher.config = type(teacher.config).model_validate(
+                {**teacher.config.model_dump(), "rotate_180": rotate_180, "jpeg_quality": jpeg_quality}
+            )
         except ValueError as e:
-            raise TeacherError(f"teacher {name_or_dir}: {str(e).splitlines()[0]}: --jpeg-quality must be 1..100") from None
+            raise TeacherError(
+                f"teacher {name_or_dir}: {str(e).splitlines()[0]}: --jpeg-quality must be 1..100"
+            ) from None
     return teacher
 
 
@@ -81,6 +99,10 @@ def _load(name_or_dir: str, *, unnorm_key: str | None, tokenizer: str | None, em
         if found is not None:
             teacher.statistics = select_statistics(found[0], unnorm_key, where=str(path), origin=found[1])
         elif unnorm_key is not None:
-            raise TeacherError(f"teacher checkpoint {path}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json")
+            raise TeacherError(
+                f"teacher checkpoint {path}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json"
+            )
         return teacher
-    raise TeacherError(f"unknown teacher {name_or_dir!r}: not a built-in ({', '.join(TEACHERS)}) nor a checkpoint directory")
+    raise TeacherError(
+        f"unknown teacher {name_or_dir!r}: not a built-in ({', '.join(TEACHERS)}) nor a checkpoint directory"
+    )

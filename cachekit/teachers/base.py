@@ -154,7 +154,7 @@ class Teacher(ABC):
     def provenance(self) -> TeacherProvenance:
         """Identity of the teacher: name, family, weights digest, config and its digest."""
 
-    def check_tasks(self, tasks: list[str]) -> None:
+    def check_tasks(self, tasks: list[str]) -> None:  # noqa: B027  (optional hook: accepts every task)
         """Raise TeacherError for any task string ``prepare`` would reject (run before any work)."""
 
     def collate(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -25,8 +25,18 @@ from ..files import atomic_write
 if TYPE_CHECKING:
     from .prismatic import PrismaticTeacher
 
-__all__ = ["ADAPTER_CONFIG", "ADAPTER_WEIGHTS", "CONFIG_FILE", "WEIGHTS_FILE", "apply_adapter", "checkpoint_digest", "file_digest", "read_config",
-           "save_teacher", "state_dict_bytes"]
+__all__ = [
+    "ADAPTER_CONFIG",
+    "ADAPTER_WEIGHTS",
+    "CONFIG_FILE",
+    "WEIGHTS_FILE",
+    "apply_adapter",
+    "checkpoint_digest",
+    "file_digest",
+    "read_config",
+    "save_teacher",
+    "state_dict_bytes",
+]
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -40,7 +50,9 @@ def state_dict_bytes(model: nn.Module) -> bytes:
     """The safetensors serialization of ``model``'s state dict: what :func:`save_teacher` writes."""
     from safetensors.torch import save
 
-    return save({k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}, metadata={"format": "pt"})
+    return save(
+        {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}, metadata={"format": "pt"}
+    )
 
 
 def file_digest(path: Path) -> str:
@@ -77,12 +89,15 @@ def apply_adapter(model: nn.Module, directory: Path) -> nn.Module:
         try:
             PeftModel.from_pretrained(model, str(directory), is_trainable=False)
         except (ValueError, RuntimeError, KeyError, OSError) as e:
-            raise TeacherError(f"teacher checkpoint {directory}: the LoRA adapter does not fit ({str(e).splitlines()[0]})") from None
+            raise TeacherError(
+                f"teacher checkpoint {directory}: the LoRA adapter does not fit ({str(e).splitlines()[0]})"
+            ) from None
     return model
 
 
 def save_teacher(teacher: PrismaticTeacher, directory: str | Path, *, overwrite: bool = False) -> Path:
-    """Write ``teacher`` as an HF-style checkpoint directory; ``config.json`` is written last (it marks completeness)."""
+    """Write ``teacher`` as an HF-style checkpoint directory; ``config.json`` is written last (it marks
+    completeness)."""
     d = Path(directory)
     if d.exists() and any(d.iterdir()) and not overwrite:
         raise TeacherError(f"cannot save teacher to {d}: the directory is not empty (pass overwrite=True)")

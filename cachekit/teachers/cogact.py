@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, cast
 
 import numpy as np
 import torch
@@ -43,7 +43,14 @@ from torch import nn
 from ..schemas import ArraySpec
 from .configs import _Config
 from .prismatic import (
-    LLAMA2_7B, TINY_LLM, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, dinosiglip_towers,
+    LLAMA2_7B,
+    TINY_LLM,
+    TOY_LLM,
+    LlmInputs,
+    PrismaticConfig,
+    PrismaticTeacher,
+    PrismaticVLM,
+    dinosiglip_towers,
 )
 
 __all__ = ["ActionModel", "COGACT_7B", "CogactConfig", "CogactPolicy", "CogactTeacher", "DIT_SIZES", "DiT", "DitConfig",
@@ -60,11 +67,16 @@ class DitConfig(_Config):
     hidden_size: int = Field(gt=0, description="Width (S/B/L: 384/768/1024).")
     num_heads: int = Field(gt=0, description="Attention heads (S/B/L: 4/12/16).")
     mlp_ratio: float = Field(4.0, gt=0, description="MLP width / hidden_size.")
-    cond_dropout: float = Field(0.1, ge=0, lt=1, description="Training probability of replacing the condition by 'uncondition'.")
+    cond_dropout: float = Field(
+        0.1, ge=0, lt=1, description="Training probability of replacing the condition by 'uncondition'."
+    )
     diffusion_steps: int = Field(100, gt=1, description="Training timesteps.")
     noise_schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="Beta schedule (cosine).")
     ddim_steps: int = Field(10, gt=0, description="DDIM sampling steps.")
-    eta: Literal[0.0] = Field(0.0, description="DDIM eta; only the deterministic 0 is implemented.")
+    # pydantic accepts a float Literal (and checks eta == 0.0); the typing spec allows none
+    eta: Literal[0.0] = Field(  # type: ignore[valid-type]
+        0.0, description="DDIM eta; only the deterministic 0 is implemented."
+    )
     cfg_scale: float = Field(1.5, ge=1, description="Classifier-free guidance scale (1: no guidance).")
 
     @model_validator(mode="after")
@@ -86,7 +98,9 @@ class CogactConfig(PrismaticConfig):
 
     cachekit_family: Literal["cogact"] = "cogact"
     action_horizon: int = Field(16, gt=0, description="Chunk length: the current step + 15 future steps.")
-    resize: Literal["lanczos", "bilinear", "bicubic"] = Field("bicubic", description="Prismatic's resize-naive (bicubic).")
+    resize: Literal["lanczos", "bilinear", "bicubic"] = Field(
+        "bicubic", description="Prismatic's resize-naive (bicubic)."
+    )
     dit: DitConfig
 
     def sequence_length(self) -> int:
@@ -98,7 +112,9 @@ class CogactConfig(PrismaticConfig):
 
 
 def cosine_betas(steps: int, max_beta: float = 0.999) -> np.ndarray:
-    """``squaredcos_cap_v2`` (improved DDPM): beta_t = 1 - abar(t+1)/abar(t), abar(t) = cos((t/T + 0.008)/1.008 pi/2)^2."""
+    """``squaredcos_cap_v2`` (improved DDPM): beta_t = 1 - abar(t+1)/abar(t), abar(t) = cos((t/T + 0.008)/1.008
+    pi/2)^2."""
+
     def abar(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
 
@@ -106,7 +122,8 @@ def cosine_betas(steps: int, max_beta: float = 0.999) -> np.ndarray:
 
 
 def ddim_timesteps(steps: int, ddim_steps: int) -> list[int]:
-    """guided-diffusion's ``space_timesteps(steps, f"ddim{n}")``: the first stride giving n evenly spaced steps from 0."""
+    """guided-diffusion's ``space_timesteps(steps, f"ddim{n}")``: the first stride giving n evenly spaced steps from
+    0."""
     for stride in range(1, steps):
         if len(range(0, steps, stride)) == ddim_steps:
             return list(range(0, steps, stride))
@@ -125,7 +142,7 @@ class TimestepEmbedder(nn.Module):
         half = self.freq_dim // 2
         freqs = torch.exp(-math.log(10000) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
         args = t[:, None].float() * freqs[None]
-        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1).to(self.mlp[0].weight.dtype))
+        return self.mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1).to(next(self.mlp.parameters()).dtype))
 
 
 class LabelEmbedder(nn.Module):
@@ -165,7 +182,12 @@ class DiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
         self.attn = Attention(hidden, num_heads=heads, qkv_bias=True)
         self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
-        self.mlp = Mlp(in_features=hidden, hidden_features=int(hidden * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=0)
+        self.mlp = Mlp(
+            in_features=hidden,
+            hidden_features=int(hidden * mlp_ratio),
+            act_layer=lambda: nn.GELU(approximate="tanh"),  # type: ignore[arg-type]  # timm only calls it
+            drop=0,
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x + self.attn(self.norm1(x))
@@ -200,13 +222,21 @@ class DiT(nn.Module):
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
-        for lin in (self.x_embedder.linear, self.z_embedder.linear, self.t_embedder.mlp[0], self.t_embedder.mlp[2], self.final_layer.linear):
-            nn.init.normal_(lin.weight, std=0.02)
+        for lin in (
+            self.x_embedder.linear,
+            self.z_embedder.linear,
+            self.t_embedder.mlp[0],
+            self.t_embedder.mlp[2],
+            self.final_layer.linear,
+        ):
+            nn.init.normal_(cast(torch.Tensor, lin.weight), std=0.02)
         nn.init.zeros_(self.x_embedder.linear.bias)
         nn.init.zeros_(self.z_embedder.linear.bias)
         nn.init.normal_(self.z_embedder.uncondition, std=0.02)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor, drop: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor, drop: torch.Tensor | None = None
+    ) -> torch.Tensor:
         c = self.t_embedder(t)[:, None] + self.z_embedder(z, drop)
         h = torch.cat([c, self.x_embedder(x)], dim=1) + self.positional_embedding
         for block in self.blocks:
@@ -284,12 +314,24 @@ def row_seeds(batch: Mapping[str, torch.Tensor], seed: int) -> list[int]:
     return out
 
 
-TINY_COGACT = CogactConfig(seed=1, image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
-                           dit=DitConfig(depth=2, hidden_size=32, num_heads=2))
+TINY_COGACT = CogactConfig(
+    seed=1,
+    image_size=32,
+    vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8),
+    llm=TINY_LLM,
+    max_prompt_tokens=40,
+    dit=DitConfig(depth=2, hidden_size=32, num_heads=2),
+)
 #: The demo's CogACT teacher before training: tiny-cogact with a 6-block backbone (prunable; trained on the toy task).
 TOY_COGACT = TINY_COGACT.model_copy(update={"llm": TOY_LLM})
-COGACT_7B = CogactConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
-                         llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, dit=dit_config("B"))
+COGACT_7B = CogactConfig(
+    dtype="bfloat16",
+    image_size=224,
+    vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
+    llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}),
+    max_prompt_tokens=64,
+    dit=dit_config("B"),
+)
 
 
 class CogactTeacher(PrismaticTeacher):
@@ -300,17 +342,30 @@ class CogactTeacher(PrismaticTeacher):
     cameras = ("primary",)
     causal = True
     suffix_description = "space token and </s> (the cognition token), always appended"
-    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-cogact": (TINY_COGACT, True), "toy-cogact": (TOY_COGACT, True),
-                                                                       "cogact-7b": (COGACT_7B, False)}
+    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {
+        "tiny-cogact": (TINY_COGACT, True),
+        "toy-cogact": (TOY_COGACT, True),
+        "cogact-7b": (COGACT_7B, False),
+    }
     config: CogactConfig
 
     def _arrays(self) -> list[ArraySpec]:
         c = self.config
         return super()._arrays() + [
-            ArraySpec(name="teacher/hidden", dtype="bfloat16", row_shape=(c.llm.hidden_size,), chunk_rows=16,
-                      description="cognition feature: last-layer hidden state at the appended </s>"),
-            ArraySpec(name="teacher/actions", dtype="float32", row_shape=(c.action_horizon, c.action_dim), chunk_rows=16,
-                      description="DDIM-sampled normalized action chunk (seeded per row), clipped to [-1, 1]"),
+            ArraySpec(
+                name="teacher/hidden",
+                dtype="bfloat16",
+                row_shape=(c.llm.hidden_size,),
+                chunk_rows=16,
+                description="cognition feature: last-layer hidden state at the appended </s>",
+            ),
+            ArraySpec(
+                name="teacher/actions",
+                dtype="float32",
+                row_shape=(c.action_horizon, c.action_dim),
+                chunk_rows=16,
+                description="DDIM-sampled normalized action chunk (seeded per row), clipped to [-1, 1]",
+            ),
         ]
 
     def _prompt_suffix(self, ids: list[int]) -> list[int]:
@@ -357,8 +412,11 @@ class CogactTeacher(PrismaticTeacher):
         actions = self.sample_actions(cog, noise)
         return {"teacher/hidden": cog.to(torch.bfloat16).cpu(), "teacher/actions": actions.float().cpu()}
 
-    def loss(self, batch: Mapping[str, torch.Tensor], *, generator: torch.Generator | None = None, repeats: int = 1) -> torch.Tensor:
-        """CogACT's training loss on ``targets/actions``; ``repeats`` draws per row (upstream's repeated_diffusion_steps)."""
+    def loss(
+        self, batch: Mapping[str, torch.Tensor], *, generator: torch.Generator | None = None, repeats: int = 1
+    ) -> torch.Tensor:
+        """CogACT's training loss on ``targets/actions``; ``repeats`` draws per row (upstream's
+        repeated_diffusion_steps)."""
         cog = self.cognition(batch).float()
         x0 = batch["targets/actions"].to(cog.device).float()
         return self.model.action_model.loss(x0.repeat(repeats, 1, 1), cog.repeat(repeats, 1), generator=generator)

@@ -14,8 +14,19 @@ from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler
 from ..errors import TeacherError
 from .widths import LayerWidth, check_widths
 
-__all__ = ["DINO_MEAN", "DINO_STD", "LLAMA2_7B", "LlmConfig", "PrismaticConfig", "SIGLIP_MEAN", "SIGLIP_STD", "TINY_LLM", "TOY_LLM",
-           "VisionTowerConfig", "dinosiglip_towers"]
+__all__ = [
+    "DINO_MEAN",
+    "DINO_STD",
+    "LLAMA2_7B",
+    "LlmConfig",
+    "PrismaticConfig",
+    "SIGLIP_MEAN",
+    "SIGLIP_STD",
+    "TINY_LLM",
+    "TOY_LLM",
+    "VisionTowerConfig",
+    "dinosiglip_towers",
+]
 
 DINO_MEAN, DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 SIGLIP_MEAN, SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
@@ -41,7 +52,9 @@ class VisionTowerConfig(_Config):
     class_token: bool = Field(True, description="Whether the ViT has a CLS token (SigLIP has none).")
     no_embed_class: bool = Field(False, description="Prefix tokens get no position embedding (DINOv2).")
     init_values: float | None = Field(None, description="LayerScale init (1e-5 for DINOv2), None: no LayerScale.")
-    global_pool: Literal["token", "map", "avg", ""] = Field("token", description="Pooling head kept for weight compatibility (unused).")
+    global_pool: Literal["token", "map", "avg", ""] = Field(
+        "token", description="Pooling head kept for weight compatibility (unused)."
+    )
     mean: tuple[float, float, float] = Field(description="Per-channel mean of the tower's input normalization.")
     std: tuple[float, float, float] = Field(description="Per-channel std of the tower's input normalization.")
 
@@ -63,7 +76,9 @@ class LlmConfig(_Config):
     max_position_embeddings: int = Field(2048, gt=0, description="Context length.")
     rms_norm_eps: float = Field(1e-5, gt=0, description="RMSNorm epsilon (Llama-2: 1e-5).")
     rope_theta: float = Field(10000.0, gt=0, description="RoPE base.")
-    layers: tuple[LayerWidth, ...] | None = Field(None, description="Per-block widths of a pruned student; None: every block dense.")
+    layers: tuple[LayerWidth, ...] | None = Field(
+        None, description="Per-block widths of a pruned student; None: every block dense."
+    )
 
     @model_serializer(mode="wrap")
     def _omit_dense(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -84,18 +99,38 @@ class LlmConfig(_Config):
 
     def widths(self) -> tuple[LayerWidth, ...]:
         """Every block's width: ``layers``, or the dense counts repeated."""
-        return self.layers if self.layers is not None else (LayerWidth(num_attention_heads=self.num_attention_heads,
-            num_key_value_heads=self.num_key_value_heads, intermediate_size=self.intermediate_size),) * self.num_hidden_layers
+        return (
+            self.layers
+            if self.layers is not None
+            else (
+                LayerWidth(
+                    num_attention_heads=self.num_attention_heads,
+                    num_key_value_heads=self.num_key_value_heads,
+                    intermediate_size=self.intermediate_size,
+                ),
+            )
+            * self.num_hidden_layers
+        )
 
     def llama(self) -> Any:
         """The ``LlamaConfig`` (SDPA attention; the mask passed in decides causal or not)."""
         from transformers import LlamaConfig
 
-        return LlamaConfig(vocab_size=self.vocab_size, hidden_size=self.hidden_size, intermediate_size=self.intermediate_size,
-                           num_hidden_layers=self.num_hidden_layers, num_attention_heads=self.num_attention_heads,
-                           num_key_value_heads=self.num_key_value_heads, max_position_embeddings=self.max_position_embeddings,
-                           rms_norm_eps=self.rms_norm_eps, rope_parameters={"rope_type": "default", "rope_theta": self.rope_theta},
-                           tie_word_embeddings=False, use_cache=False, attn_implementation="sdpa")
+        # transformers 5.5 declares LlamaConfig fields through a decorator mypy does not read
+        return LlamaConfig(  # type: ignore[call-arg]
+            vocab_size=self.vocab_size,
+            hidden_size=self.hidden_size,
+            intermediate_size=self.intermediate_size,
+            num_hidden_layers=self.num_hidden_layers,
+            num_attention_heads=self.num_attention_heads,
+            num_key_value_heads=self.num_key_value_heads,
+            max_position_embeddings=self.max_position_embeddings,
+            rms_norm_eps=self.rms_norm_eps,
+            rope_parameters={"rope_type": "default", "rope_theta": self.rope_theta},
+            tie_word_embeddings=False,
+            use_cache=False,
+            attn_implementation="sdpa",
+        )
 
 
 #: Llama-2-7B at its own vocabulary: 6,738,415,616 parameters with embeddings and LM head.
@@ -103,13 +138,37 @@ LLAMA2_7B = LlmConfig(vocab_size=32000, hidden_size=4096, intermediate_size=1100
                       num_attention_heads=32, num_key_value_heads=32)
 
 
-def dinosiglip_towers(dino: tuple[int, int, int], siglip: tuple[int, int, int], patch: int) -> tuple[VisionTowerConfig, VisionTowerConfig]:
+def dinosiglip_towers(
+    dino: tuple[int, int, int], siglip: tuple[int, int, int], patch: int
+) -> tuple[VisionTowerConfig, VisionTowerConfig]:
     """DINOv2-reg and SigLIP towers, each ``(embed_dim, depth, heads)``, with their upstream structure (timm's
     ``vit_large_patch14_reg4_dinov2`` and ``vit_so400m_patch14_siglip_224`` at (1024, 24, 16) and (1152, 27, 16))."""
-    return (VisionTowerConfig(name="dino", embed_dim=dino[0], depth=dino[1], num_heads=dino[2], patch_size=patch, reg_tokens=4,
-                              no_embed_class=True, init_values=1e-5, mean=DINO_MEAN, std=DINO_STD),
-            VisionTowerConfig(name="siglip", embed_dim=siglip[0], depth=siglip[1], num_heads=siglip[2], mlp_ratio=3.7362,
-                              patch_size=patch, class_token=False, global_pool="map", mean=SIGLIP_MEAN, std=SIGLIP_STD))
+    return (
+        VisionTowerConfig(
+            name="dino",
+            embed_dim=dino[0],
+            depth=dino[1],
+            num_heads=dino[2],
+            patch_size=patch,
+            reg_tokens=4,
+            no_embed_class=True,
+            init_values=1e-5,
+            mean=DINO_MEAN,
+            std=DINO_STD,
+        ),
+        VisionTowerConfig(
+            name="siglip",
+            embed_dim=siglip[0],
+            depth=siglip[1],
+            num_heads=siglip[2],
+            mlp_ratio=3.7362,
+            patch_size=patch,
+            class_token=False,
+            global_pool="map",
+            mean=SIGLIP_MEAN,
+            std=SIGLIP_STD,
+        ),
+    )
 
 
 #: The tiny presets' Llama: D = 64, 2 blocks of 4 heads.
@@ -126,18 +185,30 @@ class PrismaticConfig(_Config):
 
     cachekit_family: str = Field(description="Teacher family ('oft', 'cogact'): picks the adapter on load.")
     seed: int = Field(0, description="Seed of the random init (presets) -- part of the weights' identity.")
-    dtype: Literal["float32", "bfloat16", "float16"] = Field("float32", description="Compute and storage dtype of the weights.")
+    dtype: Literal["float32", "bfloat16", "float16"] = Field(
+        "float32", description="Compute and storage dtype of the weights."
+    )
     image_size: int = Field(gt=0, description="Side of the square frames the towers see (224 real).")
-    vision: tuple[VisionTowerConfig, ...] = Field(min_length=1, description="Vision towers, fused per patch in this order.")
+    vision: tuple[VisionTowerConfig, ...] = Field(
+        min_length=1, description="Vision towers, fused per patch in this order."
+    )
     llm: LlmConfig
     max_prompt_tokens: int = Field(gt=2, description="Fixed length of inputs/token_ids; longer prompts are an error.")
     action_horizon: int = Field(gt=0, description="Future steps per chunk.")
     action_dim: int = Field(7, gt=0, description="Action dimensions; the last is the gripper.")
     resize: Literal["lanczos", "bilinear", "bicubic"] = Field(description="PIL filter resizing frames to image_size.")
-    center_crop_scale: float = Field(1.0, gt=0, le=1, description="Area fraction of the centre crop (resized back); 1: none.")
-    gripper: Literal["clip_invert", "raw"] = Field("clip_invert", description="clip_invert: 1 - clip(g, 0, 1) as the RLDS LIBERO pipeline.")
-    rotate_180: bool = Field(False, description="Rotate frames by 180 degrees first (LIBERO renders upside down; OFT's eval flips them).")
-    jpeg_quality: int | None = Field(None, ge=1, le=100, description="JPEG round trip at this quality before resizing (OFT's eval: 95); None: none.")
+    center_crop_scale: float = Field(
+        1.0, gt=0, le=1, description="Area fraction of the centre crop (resized back); 1: none."
+    )
+    gripper: Literal["clip_invert", "raw"] = Field(
+        "clip_invert", description="clip_invert: 1 - clip(g, 0, 1) as the RLDS LIBERO pipeline."
+    )
+    rotate_180: bool = Field(
+        False, description="Rotate frames by 180 degrees first (LIBERO renders upside down; OFT's eval flips them)."
+    )
+    jpeg_quality: int | None = Field(
+        None, ge=1, le=100, description="JPEG round trip at this quality before resizing (OFT's eval: 95); None: none."
+    )
 
     @property
     def patches_per_image(self) -> int:
@@ -159,7 +230,9 @@ class PrismaticConfig(_Config):
         problems = []
         grids = {self.image_size // t.patch_size for t in self.vision}
         if any(self.image_size % t.patch_size for t in self.vision) or len(grids) != 1:
-            problems.append(f"image_size {self.image_size} must be a multiple of every tower's patch size, with equal grids")
+            problems.append(
+                f"image_size {self.image_size} must be a multiple of every tower's patch size, with equal grids"
+            )
         if len({t.name for t in self.vision}) != len(self.vision):
             problems.append("vision tower names must be unique")
         if self.llm.hidden_size % self.llm.num_attention_heads:

@@ -33,7 +33,9 @@ def load_checkpoint(directory: str | Path, *, device: str | torch.device | None 
     raw = read_config(d)
     family = raw.get("cachekit_family")
     if family is None:
-        raise TeacherError(f"teacher checkpoint {d}: {CONFIG_FILE} has no 'cachekit_family' (not a cachekit teacher checkpoint)")
+        raise TeacherError(
+            f"teacher checkpoint {d}: {CONFIG_FILE} has no 'cachekit_family' (not a cachekit teacher checkpoint)"
+        )
     if family not in FAMILIES:
         raise TeacherError(f"teacher checkpoint {d}: unknown family {family!r} (known: {', '.join(sorted(FAMILIES))})")
     cls = FAMILIES[family]
@@ -65,11 +67,18 @@ def _check_weights(teacher: PrismaticTeacher, path: Path) -> None:
         with safe_open(str(path), framework="pt") as f:
             found = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except (SafetensorError, OSError) as e:
-        raise TeacherError(f"teacher checkpoint {path.parent}: {WEIGHTS_FILE} is not a readable safetensors file ({e})") from None
+        raise TeacherError(
+            f"teacher checkpoint {path.parent}: {WEIGHTS_FILE} is not a readable safetensors file ({e})"
+        ) from None
     missing = sorted(set(expected) - set(found))
     extra = sorted(set(found) - set(expected))
     wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
     if missing or extra or wrong:
-        parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in (("missing", missing), ("unexpected", extra), ("mis-shaped", wrong)) if v]
-        raise TeacherError(f"teacher checkpoint {path.parent}: weights do not fit its {CONFIG_FILE}: {', '.join(parts)}")
-
+        parts = [
+            f"{len(v)} {what} (e.g. {v[0]})"
+            for what, v in (("missing", missing), ("unexpected", extra), ("mis-shaped", wrong))
+            if v
+        ]
+        raise TeacherError(
+            f"teacher checkpoint {path.parent}: weights do not fit its {CONFIG_FILE}: {', '.join(parts)}"
+        )

@@ -52,10 +52,14 @@ def inspect_teacher(src: str, **options: Any) -> dict[str, Any]:
         keys = mapping.summary()
         files = list(teacher.weight_files)
     else:
-        keys = {"mapped": len(model.state_dict()), "mapped_per_file": {"model.safetensors": len(model.state_dict())}, "ignored": {}}
+        keys = {
+            "mapped": len(model.state_dict()),
+            "mapped_per_file": {"model.safetensors": len(model.state_dict())},
+            "ignored": {},
+        }
         files = ["model.safetensors"]
     found = read_statistics(Path(src), _inline_stats(Path(src)))
-    stats = {"origin": found[1], "keys": sorted(found[0])} if found else {"origin": None, "keys": []}
+    stats: dict[str, Any] = {"origin": found[1], "keys": sorted(found[0])} if found else {"origin": None, "keys": []}
     stats["chosen"] = teacher.statistics.key if teacher.statistics is not None else None
     return {"source": src, "family": teacher.family, "layout": getattr(teacher, "layout", "cachekit"),
             "config": teacher.config.model_dump(mode="json"), "parameters": params, "statistics": stats,
@@ -73,20 +77,25 @@ def _inline_stats(d: Path) -> dict[str, Any] | None:
 def format_inspection(info: dict[str, Any]) -> str:
     """The human-readable form of :func:`inspect_teacher`'s result."""
     c, p, s, k = info["config"], info["parameters"], info["statistics"], info["keys"]
-    lines = [f"{info['source']}: {info['family']} teacher, {info['layout']} layout, {c['dtype']}",
-             f"  llm: {c['llm']['num_hidden_layers']} blocks x {c['llm']['hidden_size']}, vocab {c['llm']['vocab_size']}; "
-             f"towers: " + ", ".join(f"{t['name']} {t['embed_dim']}x{t['depth']}" for t in c["vision"]) + f"; images {c['image_size']} px",
-             "  parameters: " + ", ".join(f"{n} {v:,}" for n, v in p.items()),
-             f"  statistics: {s['origin'] or 'none (the dataset statistics will be used)'}"
-             + (f", keys {', '.join(s['keys'])}; chosen {s['chosen']}" if s["keys"] else ""),
-             f"  mapped {k['mapped']} tensors: " + ", ".join(f"{f} {n}" for f, n in k["mapped_per_file"].items()),
-             f"  ignored {len(k['ignored'])}:" + ("" if k["ignored"] else " none")]
+    lines = [
+        f"{info['source']}: {info['family']} teacher, {info['layout']} layout, {c['dtype']}",
+        f"  llm: {c['llm']['num_hidden_layers']} blocks x {c['llm']['hidden_size']}, vocab {c['llm']['vocab_size']}; "
+        f"towers: "
+        + ", ".join(f"{t['name']} {t['embed_dim']}x{t['depth']}" for t in c["vision"])
+        + f"; images {c['image_size']} px",
+        "  parameters: " + ", ".join(f"{n} {v:,}" for n, v in p.items()),
+        f"  statistics: {s['origin'] or 'none (the dataset statistics will be used)'}"
+        + (f", keys {', '.join(s['keys'])}; chosen {s['chosen']}" if s["keys"] else ""),
+        f"  mapped {k['mapped']} tensors: " + ", ".join(f"{f} {n}" for f, n in k["mapped_per_file"].items()),
+        f"  ignored {len(k['ignored'])}:" + ("" if k["ignored"] else " none"),
+    ]
     lines += [f"    {name}: {why}" for name, why in k["ignored"].items()]
     return "\n".join(lines)
 
 
 def import_teacher(src: str, out: str, **options: Any) -> tuple[Path, str]:
-    """Rewrite the checkpoint at ``src`` into ``out`` (must not exist) in cachekit's layout; returns (path, weights digest)."""
+    """Rewrite the checkpoint at ``src`` into ``out`` (must not exist) in cachekit's layout; returns (path, weights
+    digest)."""
     from .checkpoint import file_digest, save_teacher
     from .statistics import STATISTICS_FILE, read_statistics
 

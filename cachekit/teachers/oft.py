@@ -17,8 +17,10 @@ plus the space token when the tokenizer did not end with it; placeholder ids are
 embeddings are zeroed; upstream uses id 1, the tiny preset a dedicated ``<act>`` token); proprio is
 BOUNDS_Q99-normalized (all 8 dims, clipped); the gripper is ``1 - clip(g, 0, 1)`` as OFT's RLDS
 LIBERO pipeline does, and then not normalized. Frames: resize (Lanczos, as OFT's eval resize) to
-the image size, centre crop of 0.9 area resized back (bilinear), stored as uint8. Not replicated:
-the JPEG round trip of OFT's LIBERO eval, and TF's corner-aligned ``crop_and_resize`` sampling.
+the image size, centre crop of 0.9 area resized back (bilinear), stored as uint8. OFT's LIBERO eval
+also round-trips frames through JPEG first: ``jpeg_quality=95`` (``--jpeg-quality 95``) does, with
+PIL's accurate IDCT where TF's ``decode_image`` uses the fast one; TF's corner-aligned
+``crop_and_resize`` sampling is not replicated (docs/guide.md measures each difference).
 """
 
 from __future__ import annotations
@@ -35,10 +37,29 @@ from ..errors import TeacherError
 from ..schemas import ArraySpec
 from .base import ActionNormalizer, SourceRow
 from .prismatic import (
-    LLAMA2_7B, TINY_LLM, TINY_WORDS, TOY_LLM, LlmInputs, PrismaticConfig, PrismaticTeacher, PrismaticVLM, _bounds, dinosiglip_towers,
+    LLAMA2_7B,
+    TINY_LLM,
+    TINY_WORDS,
+    TOY_LLM,
+    LlmInputs,
+    PrismaticConfig,
+    PrismaticTeacher,
+    PrismaticVLM,
+    _bounds,
+    dinosiglip_towers,
 )
 
-__all__ = ["L1RegressionActionHead", "MLPResNet", "OftConfig", "OftPolicy", "OftTeacher", "ProprioProjector", "OFT_7B", "TINY_OFT", "TOY_OFT"]
+__all__ = [
+    "L1RegressionActionHead",
+    "MLPResNet",
+    "OftConfig",
+    "OftPolicy",
+    "OftTeacher",
+    "ProprioProjector",
+    "OFT_7B",
+    "TINY_OFT",
+    "TOY_OFT",
+]
 
 
 class OftConfig(PrismaticConfig):
@@ -48,7 +69,9 @@ class OftConfig(PrismaticConfig):
     action_horizon: int = Field(8, gt=0, description="Chunk length (8 on LIBERO).")
     proprio_dim: int = Field(8, gt=0, description="observation.state dimensions (8 on LIBERO).")
     head_blocks: int = Field(2, ge=0, description="Residual blocks of the MLP-ResNet head.")
-    action_placeholder_id: int = Field(1, ge=0, description="Id of the placeholder tokens (upstream: 1; zeroed anyway).")
+    action_placeholder_id: int = Field(
+        1, ge=0, description="Id of the placeholder tokens (upstream: 1; zeroed anyway)."
+    )
 
     @property
     def action_tokens(self) -> int:
@@ -121,12 +144,22 @@ class OftPolicy(PrismaticVLM):
     def __init__(self, cfg: OftConfig):
         super().__init__(cfg)
         self.proprio_projector = ProprioProjector(cfg.proprio_dim, cfg.llm.hidden_size)
-        self.action_head = L1RegressionActionHead(cfg.llm.hidden_size, cfg.action_dim, cfg.action_horizon, cfg.head_blocks)
+        self.action_head = L1RegressionActionHead(
+            cfg.llm.hidden_size, cfg.action_dim, cfg.action_horizon, cfg.head_blocks
+        )
 
 
-TINY_OFT = OftConfig(image_size=32, vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8), llm=TINY_LLM, max_prompt_tokens=40,
-                     resize="lanczos", center_crop_scale=0.9, action_placeholder_id=TINY_WORDS.index("<act>") + 5)
-#: The demo's OFT teacher before training: tiny-oft's towers with a 6-block backbone (prunable; trained on the toy task).
+TINY_OFT = OftConfig(
+    image_size=32,
+    vision=dinosiglip_towers((32, 2, 2), (48, 2, 2), 8),
+    llm=TINY_LLM,
+    max_prompt_tokens=40,
+    resize="lanczos",
+    center_crop_scale=0.9,
+    action_placeholder_id=TINY_WORDS.index("<act>") + 5,
+)
+#: The demo's OFT teacher before training: tiny-oft's towers with a 6-block backbone (prunable; trained on the toy
+#: task).
 TOY_OFT = TINY_OFT.model_copy(update={"llm": TOY_LLM})
 OFT_7B = OftConfig(dtype="bfloat16", image_size=224, vision=dinosiglip_towers((1024, 24, 16), (1152, 27, 16), 14),
                    llm=LLAMA2_7B.model_copy(update={"vocab_size": 32064}), max_prompt_tokens=64, resize="lanczos",
@@ -141,9 +174,14 @@ class OftTeacher(PrismaticTeacher):
     cameras = ("primary", "wrist")
     causal = False
     needs_state = True
-    suffix_description = "space token (if missing); then, in forward, 56 action placeholders (embeddings zeroed) and </s>"
-    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {"tiny-oft": (TINY_OFT, True), "toy-oft": (TOY_OFT, True),
-                                                                       "oft-7b": (OFT_7B, False)}
+    suffix_description = (
+        "space token (if missing); then, in forward, 56 action placeholders (embeddings zeroed) and </s>"
+    )
+    presets: ClassVar[dict[str, tuple[PrismaticConfig, bool]]] = {
+        "tiny-oft": (TINY_OFT, True),
+        "toy-oft": (TOY_OFT, True),
+        "oft-7b": (OFT_7B, False),
+    }
     config: OftConfig
 
     def __init__(self, config: OftConfig, **kwargs: Any):
@@ -153,20 +191,39 @@ class OftTeacher(PrismaticTeacher):
     def _arrays(self) -> list[ArraySpec]:
         c = self.config
         out = super()._arrays()
-        out.insert(len(self.cameras) + 2, ArraySpec(name="inputs/proprio", dtype="float32", row_shape=(c.proprio_dim,), chunk_rows=16,
-                                                     description="observation.state, normalized (bounds_q99, all dims)"))
+        out.insert(
+            len(self.cameras) + 2,
+            ArraySpec(
+                name="inputs/proprio",
+                dtype="float32",
+                row_shape=(c.proprio_dim,),
+                chunk_rows=16,
+                description="observation.state, normalized (bounds_q99, all dims)",
+            ),
+        )
         return out + [
-            ArraySpec(name="teacher/hidden", dtype="bfloat16", row_shape=(c.action_tokens, c.llm.hidden_size), chunk_rows=16,
-                      description="last-layer hidden states one before each of the 56 action placeholders"),
-            ArraySpec(name="teacher/actions", dtype="float32", row_shape=(c.action_horizon, c.action_dim), chunk_rows=16,
-                      description="the L1 regression head's normalized action chunk"),
+            ArraySpec(
+                name="teacher/hidden",
+                dtype="bfloat16",
+                row_shape=(c.action_tokens, c.llm.hidden_size),
+                chunk_rows=16,
+                description="last-layer hidden states one before each of the 56 action placeholders",
+            ),
+            ArraySpec(
+                name="teacher/actions",
+                dtype="float32",
+                row_shape=(c.action_horizon, c.action_dim),
+                chunk_rows=16,
+                description="the L1 regression head's normalized action chunk",
+            ),
         ]
 
     def _prompt_suffix(self, ids: list[int]) -> list[int]:
         return ids if ids[-1] == self.space else [*ids, self.space]
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
-        """Actions and proprio: the checkpoint's statistics when it carries them, else BOUNDS_Q99 from lerobot's stats."""
+        """Actions and proprio: the checkpoint's statistics when it carries them, else BOUNDS_Q99 from lerobot's
+        stats."""
         super().bind(stats)
         if self.statistics is not None:
             from .statistics import checkpoint_normalizers
@@ -191,7 +248,9 @@ class OftTeacher(PrismaticTeacher):
             raise TeacherError("teacher is not bound to dataset stats yet (call bind)")
         state = np.asarray(row.state, np.float32).reshape(-1)
         if state.size != self.config.proprio_dim:
-            raise TeacherError(f"observation.state has {state.size} dimensions, teacher {self.name} expects {self.config.proprio_dim}")
+            raise TeacherError(
+                f"observation.state has {state.size} dimensions, teacher {self.name} expects {self.config.proprio_dim}"
+            )
         return {"inputs/proprio": self.proprio_normalizer(state)}
 
     def _new_model(self) -> nn.Module:
@@ -216,7 +275,9 @@ class OftTeacher(PrismaticTeacher):
         prefix = patches.shape[1] + 1  # tokens spliced in after BOS
         embeds = torch.cat([emb[:, :1], patches.to(emb.dtype), proprio.to(emb.dtype), emb[:, 1:]], 1)
         valid = torch.cat([text_valid[:, :1], text_valid.new_ones(B, prefix), text_valid[:, 1:]], 1)
-        token_ids = torch.cat([text[:, :1], text.new_full((B, prefix - 1), -1), text.new_full((B, 1), -2), text[:, 1:]], 1)
+        token_ids = torch.cat(
+            [text[:, :1], text.new_full((B, prefix - 1), -1), text.new_full((B, 1), -2), text[:, 1:]], 1
+        )
         # placeholder j sits at text index n + j, i.e. position n + j + prefix; take the one before it
         targets = n + prefix - 1 + torch.arange(K, device=ids.device)[None]
         return LlmInputs(embeds=embeds, valid=valid, token_ids=token_ids, targets=targets)

@@ -16,9 +16,9 @@ This module holds those parts and everything the two families share around them:
   :mod:`cachekit.teachers.checkpoint` and read by :mod:`cachekit.teachers.families`; the weights
   digest is xxh3-128 over the safetensors bytes.
 
-Attention goes through an explicit 4-D additive mask (:func:`attention_bias`): transformers 5.5
-returns a 4-D mask unchanged from ``create_causal_mask``, so one code path gives OFT's
-bidirectional attention and CogACT's causal attention, both with pad keys masked.
+Attention goes through an explicit 4-D additive mask (:func:`attention_bias`), which transformers
+takes as it is (:func:`cachekit.compat.llama_hidden_states` checks that), so one code path gives
+OFT's bidirectional attention and CogACT's causal attention, both with pad keys masked.
 
 transformers and timm are imported lazily (importing them costs seconds; listing teachers should not).
 """
@@ -38,26 +38,48 @@ import xxhash
 from PIL import Image
 from torch import nn
 
+from ..compat import llama_hidden_states, rebuild_rotary
 from ..errors import TeacherError
 from ..fingerprint import digest_json
 from ..schemas import ArraySpec, CodecSpec, TeacherProvenance
 from ..tasks import TASKS
 from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
-from .configs import (DINO_MEAN, DINO_STD, LLAMA2_7B, SIGLIP_MEAN, SIGLIP_STD, TINY_LLM, TOY_LLM, LlmConfig,
-                      PrismaticConfig, VisionTowerConfig, dinosiglip_towers)
-from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, apply_adapter, checkpoint_digest, file_digest, save_teacher, state_dict_bytes
+from .checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    apply_adapter,
+    checkpoint_digest,
+    file_digest,
+    save_teacher,
+    state_dict_bytes,
+)
+from .configs import (
+    DINO_MEAN,
+    DINO_STD,
+    LLAMA2_7B,
+    SIGLIP_MEAN,
+    SIGLIP_STD,
+    TINY_LLM,
+    TOY_LLM,
+    LlmConfig,
+    PrismaticConfig,
+    VisionTowerConfig,
+    dinosiglip_towers,
+)
 from .statistics import CheckpointStatistics
 from .synthetic import prompt_for
 from .widths import LayerWidth, shrink_blocks
 
 __all__ = ["CONFIG_FILE", "DINO_MEAN", "DINO_STD", "FusedMLPProjector", "FusedVisionBackbone", "LLAMA2_7B",
-           "LayerWidth", "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN", "SIGLIP_STD",
-           "SPACE_TOKEN", "TINY_LLM", "TOY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE", "attention_bias", "build_word_tokenizer",
-           "dinosiglip_towers", "file_digest", "save_teacher", "state_dict_bytes"]
+           "LayerWidth", "LlmConfig", "LlmInputs", "PrismaticConfig", "PrismaticTeacher", "PrismaticVLM", "SIGLIP_MEAN",
+           "SIGLIP_STD", "SPACE_TOKEN", "TINY_LLM", "TOY_LLM", "TINY_WORDS", "VisionTowerConfig", "WEIGHTS_FILE",
+           "attention_bias", "build_word_tokenizer", "dinosiglip_towers", "file_digest", "save_teacher",
+           "state_dict_bytes"]
 
 #: SentencePiece's lone-space piece (id 29871 in Llama-2): OpenVLA appends it after "Out:".
 SPACE_TOKEN = "\u2581"
-_FRAME_CODEC = CodecSpec(name="blosc-lz4", level=5, shuffle="none")
+#: Camera frames: the build measures the codec on the first shard (cachekit.codecs.choose_codec).
+_FRAME_CODEC = CodecSpec(name="auto")
 #: Words of the presets' offline tokenizer: the prompt template, the toy tasks, common LIBERO words.
 TINY_WORDS = tuple(dict.fromkeys(
     "In : What action should the robot take to ? Out <act>".split() + " ".join(TASKS).split()
@@ -70,8 +92,9 @@ def _vit(t: VisionTowerConfig, image_size: int) -> nn.Module:
     from timm.models.vision_transformer import VisionTransformer
 
     return VisionTransformer(img_size=image_size, patch_size=t.patch_size, embed_dim=t.embed_dim, depth=t.depth,
-                             num_heads=t.num_heads, mlp_ratio=t.mlp_ratio, class_token=t.class_token, no_embed_class=t.no_embed_class,
-                             reg_tokens=t.reg_tokens, init_values=t.init_values, global_pool=t.global_pool, num_classes=0)
+                             num_heads=t.num_heads, mlp_ratio=t.mlp_ratio, class_token=t.class_token,
+                             no_embed_class=t.no_embed_class, reg_tokens=t.reg_tokens, init_values=t.init_values,
+                             global_pool=t.global_pool, num_classes=0)
 
 
 class FusedVisionBackbone(nn.Module):
@@ -84,6 +107,7 @@ class FusedVisionBackbone(nn.Module):
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3 * towers, S, S) normalized -> (B, patches, vision_dim)."""
         feats = []
+        vit: Any  # a timm VisionTransformer (a ModuleDict gives it back as nn.Module)
         for vit, x in zip(self.featurizers.values(), pixels.split(3, dim=1), strict=True):
             (f,) = vit.forward_intermediates(x, indices=[len(vit.blocks) - 2], norm=False, output_fmt="NLC",
                                              intermediates_only=True, stop_early=True)
@@ -129,7 +153,7 @@ class PrismaticVLM(nn.Module):
     def last_hidden(self, embeds: torch.Tensor, valid: torch.Tensor, *, causal: bool) -> torch.Tensor:
         """Last-layer hidden states (after the final RMSNorm, as ``hidden_states[-1]``) of the whole sequence."""
         bias = attention_bias(valid, causal=causal, dtype=embeds.dtype)
-        return self.language_model.model(inputs_embeds=embeds, attention_mask=bias, use_cache=False).last_hidden_state
+        return llama_hidden_states(self.language_model.model, embeds, bias)
 
 
 def attention_bias(valid: torch.Tensor, *, causal: bool, dtype: torch.dtype) -> torch.Tensor:
@@ -176,30 +200,26 @@ def build_word_tokenizer(words: Sequence[str]) -> Any:
     tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
     tok.post_processor = processors.TemplateProcessing(single="<s> $A", special_tokens=[("<s>", 1)])
-    return PreTrainedTokenizerFast(tokenizer_object=tok, bos_token="<s>", eos_token="</s>", unk_token="<unk>", pad_token="<pad>")
-
-
-def _rebuild_rotary(model: nn.Module, device: torch.device) -> None:
-    """Non-persistent RoPE buffers are not in the checkpoint: recompute them after a meta-device load."""
-    from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
-
-    for parent in list(model.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, LlamaRotaryEmbedding):
-                setattr(parent, name, LlamaRotaryEmbedding(child.config, device=device))
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok, bos_token="<s>", eos_token="</s>", unk_token="<unk>", pad_token="<pad>"
+    )
 
 
 # -- the teacher ---------------------------------------------------------------------------------
 
 
-def _bounds(stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int) -> tuple[tuple[float, ...], tuple[float, ...], str]:
+def _bounds(
+    stats: Mapping[str, Mapping[str, Any]], keys: Sequence[str], what: str, dim: int
+) -> tuple[tuple[float, ...], tuple[float, ...], str]:
     """q01/q99 (min/max when quantiles are absent) of the first of ``keys`` present in lerobot's stats, and
     which they are (``bounds_q99`` or ``bounds_min_max``)."""
     s = next((stats[k] for k in keys if k in stats), {})
     kind = "bounds_q99" if "q01" in s and "q99" in s else "bounds_min_max"
     lo, hi = s.get("q01", s.get("min")), s.get("q99", s.get("max"))
     if lo is None or hi is None:
-        raise TeacherError(f"dataset stats have no q01/q99 (or min/max) for {what} (looked for {', '.join(keys)}): cannot normalize it")
+        raise TeacherError(
+            f"dataset stats have no q01/q99 (or min/max) for {what} (looked for {', '.join(keys)}): cannot normalize it"
+        )
     lo, hi = np.asarray(lo, np.float64).reshape(-1), np.asarray(hi, np.float64).reshape(-1)
     if lo.size != dim or hi.size != dim:
         raise TeacherError(f"dataset {what} has {lo.size} dimensions, the teacher expects {dim}")
@@ -249,7 +269,8 @@ class PrismaticTeacher(Teacher):
         if problems:
             raise TeacherError(f"teacher {name}: unusable tokenizer: {'; '.join(problems)}")
         self.spec = TeacherSpec(family=self.family, cameras=self.cameras, needs_state=self.needs_state, state_dim=8,
-                                action_horizon=config.action_horizon, action_dim=config.action_dim, arrays=tuple(self._arrays()))
+                                action_horizon=config.action_horizon, action_dim=config.action_dim,
+                                arrays=tuple(self._arrays()))
 
     @classmethod
     def preset(cls, name: str, *, device: str | torch.device | None = None) -> PrismaticTeacher:
@@ -273,16 +294,47 @@ class PrismaticTeacher(Teacher):
 
     def _arrays(self) -> list[ArraySpec]:
         S, T, c = self.config.image_size, self.config.max_prompt_tokens, self.config
-        out = [ArraySpec(name=f"inputs/image_{cam}", dtype="uint8", row_shape=(S, S, 3), chunk_rows=16, codec=_FRAME_CODEC,
-                         description=f"{cam} camera as the teacher saw it: resized to {S}x{S}"
-                                     + (f", centre crop {c.center_crop_scale} area resized back" if c.center_crop_scale < 1 else ""))
-               for cam in self.cameras]
+        out = [
+            ArraySpec(
+                name=f"inputs/image_{cam}",
+                dtype="uint8",
+                row_shape=(S, S, 3),
+                chunk_rows=16,
+                codec=_FRAME_CODEC,
+                description=f"{cam} camera as the teacher saw it: resized to {S}x{S}"
+                + (f", centre crop {c.center_crop_scale} area resized back" if c.center_crop_scale < 1 else ""),
+            )
+            for cam in self.cameras
+        ]
         return out + [
-            ArraySpec(name="inputs/token_ids", dtype="int32", row_shape=(T,), chunk_rows=16, description="prompt token ids, right-padded with pad"),
-            ArraySpec(name="inputs/attention_mask", dtype="bool", row_shape=(T,), chunk_rows=16, description="True for real prompt tokens"),
-            ArraySpec(name="targets/actions", dtype="float32", row_shape=(c.action_horizon, c.action_dim), chunk_rows=16,
-                      description="ground-truth action chunk, normalized (bounds_q99; gripper " + c.gripper + ")"),
-            ArraySpec(name="targets/action_is_pad", dtype="bool", row_shape=(c.action_horizon,), chunk_rows=16, description="True past the episode's end"),
+            ArraySpec(
+                name="inputs/token_ids",
+                dtype="int32",
+                row_shape=(T,),
+                chunk_rows=16,
+                description="prompt token ids, right-padded with pad",
+            ),
+            ArraySpec(
+                name="inputs/attention_mask",
+                dtype="bool",
+                row_shape=(T,),
+                chunk_rows=16,
+                description="True for real prompt tokens",
+            ),
+            ArraySpec(
+                name="targets/actions",
+                dtype="float32",
+                row_shape=(c.action_horizon, c.action_dim),
+                chunk_rows=16,
+                description="ground-truth action chunk, normalized (bounds_q99; gripper " + c.gripper + ")",
+            ),
+            ArraySpec(
+                name="targets/action_is_pad",
+                dtype="bool",
+                row_shape=(c.action_horizon,),
+                chunk_rows=16,
+                description="True past the episode's end",
+            ),
         ]
 
     @abstractmethod
@@ -323,7 +375,9 @@ class PrismaticTeacher(Teacher):
         if self.statistics is not None:
             from .statistics import checkpoint_normalizers
 
-            self.normalizer, _ = checkpoint_normalizers(self.statistics, action_dim=A, proprio_dim=None, where=self.name)
+            self.normalizer, _ = checkpoint_normalizers(
+                self.statistics, action_dim=A, proprio_dim=None, where=self.name
+            )
             return
         lo, hi, kind = _bounds(stats, ("action", "actions"), "action", A)
         self.normalizer = ActionNormalizer(lo, hi, mask=tuple([True] * (A - 1) + [False]), kind=kind)
@@ -352,7 +406,8 @@ class PrismaticTeacher(Teacher):
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise TeacherError(f"frames must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
         S, c = self.config.image_size, self.config
-        filt = {"lanczos": Image.LANCZOS, "bilinear": Image.BILINEAR, "bicubic": Image.BICUBIC}[c.resize]
+        R = Image.Resampling
+        filt = {"lanczos": R.LANCZOS, "bilinear": R.BILINEAR, "bicubic": R.BICUBIC}[c.resize]
         if c.rotate_180:
             img = np.ascontiguousarray(img[::-1, ::-1])
         pil = Image.fromarray(img)
@@ -366,7 +421,7 @@ class PrismaticTeacher(Teacher):
         if c.center_crop_scale < 1:
             side = math.sqrt(c.center_crop_scale) * S
             lo = (S - side) / 2
-            pil = pil.resize((S, S), Image.BILINEAR, box=(lo, lo, lo + side, lo + side))
+            pil = pil.resize((S, S), Image.Resampling.BILINEAR, box=(lo, lo, lo + side, lo + side))
         return np.ascontiguousarray(np.asarray(pil), dtype=np.uint8)
 
     def gripper_transform(self, actions: np.ndarray) -> np.ndarray:
@@ -382,7 +437,10 @@ class PrismaticTeacher(Teacher):
         ids = self.tokenize(row.task)
         T = self.config.max_prompt_tokens
         if len(ids) > T:
-            raise TeacherError(f"prompt of episode {row.episode_index} has {len(ids)} tokens, more than max_prompt_tokens={T}: {row.task!r}")
+            raise TeacherError(
+                f"prompt of episode {row.episode_index} has {len(ids)} tokens, more than max_prompt_tokens={T}: "
+                f"{row.task!r}"
+            )
         out: dict[str, np.ndarray] = {}
         for cam in self.cameras:
             if cam not in row.images:
@@ -408,8 +466,14 @@ class PrismaticTeacher(Teacher):
             v = batch.get(k)
             if v is not None and v.dtype == torch.uint8:
                 x = v.permute(0, 3, 1, 2).float().div_(255.0)
-                out[k] = torch.cat([(x - torch.tensor(t.mean, device=x.device).view(1, 3, 1, 1))
-                                    / torch.tensor(t.std, device=x.device).view(1, 3, 1, 1) for t in self.config.vision], dim=1)
+                out[k] = torch.cat(
+                    [
+                        (x - torch.tensor(t.mean, device=x.device).view(1, 3, 1, 1))
+                        / torch.tensor(t.std, device=x.device).view(1, 3, 1, 1)
+                        for t in self.config.vision
+                    ],
+                    dim=1,
+                )
         return out
 
     def _device_batch(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -430,7 +494,7 @@ class PrismaticTeacher(Teacher):
     # -- weights -----------------------------------------------------------------------------------
 
     @property
-    def model(self) -> nn.Module:
+    def model(self) -> Any:  # the family's policy: its parts are reached as attributes, which nn.Module types loosely
         """The model, built (presets) or loaded (checkpoints) on first use, in eval mode on ``device``."""
         if self._model is None:
             with torch.inference_mode(False):  # first use is often inside forward: weights must stay normal tensors
@@ -454,8 +518,10 @@ class PrismaticTeacher(Teacher):
     def _load_model(self) -> nn.Module:
         if self.checkpoint is None:
             if not self.materialize:
-                raise TeacherError(f"{self.name} is a planning preset (build_model(device='meta') for shapes and counts); "
-                                   "load a checkpoint directory to run a real-size teacher")
+                raise TeacherError(
+                    f"{self.name} is a planning preset (build_model(device='meta') for shapes and counts); "
+                    "load a checkpoint directory to run a real-size teacher"
+                )
             model = self.build_model(self.device)
         else:
             from safetensors.torch import load_file
@@ -466,8 +532,11 @@ class PrismaticTeacher(Teacher):
             try:
                 model.load_state_dict(state, strict=True, assign=True)
             except RuntimeError as e:
-                raise TeacherError(f"teacher checkpoint {self.checkpoint}: weights do not fit its config.json ({str(e).splitlines()[0]})") from None
-            _rebuild_rotary(model, self.device)
+                raise TeacherError(
+                    f"teacher checkpoint {self.checkpoint}: weights do not fit its config.json "
+                    f"({str(e).splitlines()[0]})"
+                ) from None
+            rebuild_rotary(model, self.device)  # non-persistent RoPE buffers: not in the checkpoint
             apply_adapter(model, self.checkpoint)
         return model.eval()
 

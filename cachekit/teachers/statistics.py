@@ -32,7 +32,14 @@ from ..errors import TeacherError
 from ..fingerprint import canonical_json
 from .base import ActionNormalizer
 
-__all__ = ["STATISTICS_FILE", "UPSTREAM_EPS", "CheckpointStatistics", "checkpoint_normalizers", "read_statistics", "select_statistics"]
+__all__ = [
+    "STATISTICS_FILE",
+    "UPSTREAM_EPS",
+    "CheckpointStatistics",
+    "checkpoint_normalizers",
+    "read_statistics",
+    "select_statistics",
+]
 
 STATISTICS_FILE = "dataset_statistics.json"
 #: The epsilon in upstream's denominator: a dimension with q01 == q99 (but min != max) maps to -1 or +1, not 0.
@@ -58,7 +65,9 @@ def read_statistics(directory: Path, inline: Mapping[str, Any] | None = None) ->
         try:
             stats = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise TeacherError(f"teacher checkpoint {directory}: {STATISTICS_FILE} is not readable JSON ({e})") from None
+            raise TeacherError(
+                f"teacher checkpoint {directory}: {STATISTICS_FILE} is not readable JSON ({e})"
+            ) from None
         origin = STATISTICS_FILE
     elif inline:
         stats, origin = dict(inline), "config.json norm_stats"
@@ -69,7 +78,9 @@ def read_statistics(directory: Path, inline: Mapping[str, Any] | None = None) ->
     return stats, origin
 
 
-def select_statistics(stats: Mapping[str, Any], unnorm_key: str | None, *, where: str, origin: str) -> CheckpointStatistics:
+def select_statistics(
+    stats: Mapping[str, Any], unnorm_key: str | None, *, where: str, origin: str
+) -> CheckpointStatistics:
     """The entry for ``unnorm_key``: the only key when None; ``libero_10`` also finds ``libero_10_no_noops``."""
     keys = sorted(stats)
     if unnorm_key is None:
@@ -93,18 +104,24 @@ def _field(entry: Mapping[str, Any], part: str, name: str, dim: int, where: str)
         raise TeacherError(f"teacher {where}: statistics have no {part}.{name}")
     v = np.asarray(block[name], np.float64).reshape(-1)
     if v.size != dim:
-        raise TeacherError(f"teacher {where}: statistics {part}.{name} has {v.size} dimensions, the teacher expects {dim}")
+        raise TeacherError(
+            f"teacher {where}: statistics {part}.{name} has {v.size} dimensions, the teacher expects {dim}"
+        )
     return v
 
 
-def _normalizer(stats: CheckpointStatistics, part: str, dim: int, where: str, default_mask: list[bool]) -> ActionNormalizer:
+def _normalizer(
+    stats: CheckpointStatistics, part: str, dim: int, where: str, default_mask: list[bool]
+) -> ActionNormalizer:
     e = stats.entry
     q01, q99 = _field(e, part, "q01", dim, where), _field(e, part, "q99", dim, where)
     lo, hi = _field(e, part, "min", dim, where), _field(e, part, "max", dim, where)
     block = e[part]
     mask = [bool(m) for m in block["mask"]] if "mask" in block else default_mask
     if len(mask) != dim:
-        raise TeacherError(f"teacher {where}: statistics {part}.mask has {len(mask)} dimensions, the teacher expects {dim}")
+        raise TeacherError(
+            f"teacher {where}: statistics {part}.mask has {len(mask)} dimensions, the teacher expects {dim}"
+        )
     return ActionNormalizer(tuple(map(float, q01)), tuple(map(float, q99)), tuple(mask), eps=UPSTREAM_EPS,
                             zero=tuple(bool(a == b) for a, b in zip(lo, hi, strict=True)), kind="bounds_q99",
                             source=stats.describe())

@@ -26,7 +26,8 @@ from .base import ActionNormalizer, SourceRow, Teacher, TeacherSpec
 
 __all__ = ["SyntheticTeacher", "prompt_for"]
 
-_FRAME_CODEC = CodecSpec(name="blosc-lz4", level=5, shuffle="none")
+#: Camera frames: the build measures the codec on the first shard (cachekit.codecs.choose_codec).
+_FRAME_CODEC = CodecSpec(name="auto")
 
 
 def prompt_for(instruction: str) -> str:
@@ -42,11 +43,22 @@ def _word_tokens(text: str, vocab: int) -> list[int]:
 class SyntheticTeacher(Teacher):
     """A seeded, row-wise deterministic teacher at real shapes. ``family``: 'oft' or 'cogact'."""
 
-    def __init__(self, family: str, *, seed: int = 0, hidden_dim: int = 4096, image_size: int = 224, max_tokens: int = 64, vocab: int = 32000):
+    def __init__(
+        self,
+        family: str,
+        *,
+        seed: int = 0,
+        hidden_dim: int = 4096,
+        image_size: int = 224,
+        max_tokens: int = 64,
+        vocab: int = 32000,
+    ):
         if family not in ("oft", "cogact"):
             raise TeacherError(f"synthetic teacher family must be 'oft' or 'cogact', not {family!r}")
         if image_size % 4:
-            raise TeacherError(f"synthetic teacher image_size must be a multiple of 4 (4x4 pooled features), got {image_size}")
+            raise TeacherError(
+                f"synthetic teacher image_size must be a multiple of 4 (4x4 pooled features), got {image_size}"
+            )
         self.family, self.seed, self.hidden_dim = family, seed, hidden_dim
         self.image_size, self.max_tokens, self.vocab = image_size, max_tokens, vocab
         oft = family == "oft"
@@ -54,21 +66,73 @@ class SyntheticTeacher(Teacher):
         self.cameras = ("primary", "wrist") if oft else ("primary",)
         self.positions = 56 if oft else 1  # hidden-state rows per sample
         S = image_size
-        arrays = [ArraySpec(name=f"inputs/image_{c}", dtype="uint8", row_shape=(S, S, 3), chunk_rows=16, codec=_FRAME_CODEC,
-                            description=f"{c} camera, resized to {S}x{S}, uint8 as the teacher saw it") for c in self.cameras]
+        arrays = [
+            ArraySpec(
+                name=f"inputs/image_{c}",
+                dtype="uint8",
+                row_shape=(S, S, 3),
+                chunk_rows=16,
+                codec=_FRAME_CODEC,
+                description=f"{c} camera, resized to {S}x{S}, uint8 as the teacher saw it",
+            )
+            for c in self.cameras
+        ]
         arrays += [
-            ArraySpec(name="inputs/token_ids", dtype="int32", row_shape=(max_tokens,), chunk_rows=16, description="prompt token ids, right-padded with 0"),
-            ArraySpec(name="inputs/attention_mask", dtype="bool", row_shape=(max_tokens,), chunk_rows=16, description="True for real prompt tokens"),
+            ArraySpec(
+                name="inputs/token_ids",
+                dtype="int32",
+                row_shape=(max_tokens,),
+                chunk_rows=16,
+                description="prompt token ids, right-padded with 0",
+            ),
+            ArraySpec(
+                name="inputs/attention_mask",
+                dtype="bool",
+                row_shape=(max_tokens,),
+                chunk_rows=16,
+                description="True for real prompt tokens",
+            ),
         ]
         if oft:
-            arrays.append(ArraySpec(name="inputs/proprio", dtype="float32", row_shape=(8,), chunk_rows=16, description="observation.state"))
+            arrays.append(
+                ArraySpec(
+                    name="inputs/proprio",
+                    dtype="float32",
+                    row_shape=(8,),
+                    chunk_rows=16,
+                    description="observation.state",
+                )
+            )
         hidden_shape = (56, hidden_dim) if oft else (hidden_dim,)
         arrays += [
-            ArraySpec(name="targets/actions", dtype="float32", row_shape=(horizon, 7), chunk_rows=16, description="ground-truth action chunk, normalized (bounds_q99)"),
-            ArraySpec(name="targets/action_is_pad", dtype="bool", row_shape=(horizon,), chunk_rows=16, description="True past the episode's end"),
-            ArraySpec(name="teacher/hidden", dtype="bfloat16", row_shape=hidden_shape, chunk_rows=16,
-                      description="last-layer hidden states at the action positions" if oft else "cognition feature"),
-            ArraySpec(name="teacher/actions", dtype="float32", row_shape=(horizon, 7), chunk_rows=16, description="the teacher's predicted (normalized) actions"),
+            ArraySpec(
+                name="targets/actions",
+                dtype="float32",
+                row_shape=(horizon, 7),
+                chunk_rows=16,
+                description="ground-truth action chunk, normalized (bounds_q99)",
+            ),
+            ArraySpec(
+                name="targets/action_is_pad",
+                dtype="bool",
+                row_shape=(horizon,),
+                chunk_rows=16,
+                description="True past the episode's end",
+            ),
+            ArraySpec(
+                name="teacher/hidden",
+                dtype="bfloat16",
+                row_shape=hidden_shape,
+                chunk_rows=16,
+                description="last-layer hidden states at the action positions" if oft else "cognition feature",
+            ),
+            ArraySpec(
+                name="teacher/actions",
+                dtype="float32",
+                row_shape=(horizon, 7),
+                chunk_rows=16,
+                description="the teacher's predicted (normalized) actions",
+            ),
         ]
         self.spec = TeacherSpec(family=f"synthetic-{family}", cameras=self.cameras, needs_state=oft, state_dim=8,
                                 action_horizon=horizon, action_dim=7, arrays=tuple(arrays))
@@ -85,8 +149,13 @@ class SyntheticTeacher(Teacher):
     def provenance(self) -> TeacherProvenance:
         """Name, family and digests; the 'weights' of a synthetic teacher are its seed and config."""
         cfg = self.config()
-        return TeacherProvenance(name=self.spec.family, family=self.spec.family, weights_digest=digest_json({"seed": self.seed, **cfg}),
-                                 config=cfg, config_digest=digest_json(cfg))
+        return TeacherProvenance(
+            name=self.spec.family,
+            family=self.spec.family,
+            weights_digest=digest_json({"seed": self.seed, **cfg}),
+            config=cfg,
+            config_digest=digest_json(cfg),
+        )
 
     def bind(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
         """Take q01/q99 of ``action`` from lerobot's stats (min/max when quantiles are absent)."""
@@ -96,9 +165,13 @@ class SyntheticTeacher(Teacher):
             raise TeacherError("dataset stats have no q01/q99 (or min/max) for 'action': cannot normalize actions")
         lo, hi = np.asarray(lo, np.float32).reshape(-1), np.asarray(hi, np.float32).reshape(-1)
         if lo.size != self.spec.action_dim:
-            raise TeacherError(f"dataset actions have {lo.size} dimensions, teacher {self.spec.family} expects {self.spec.action_dim}")
+            raise TeacherError(
+                f"dataset actions have {lo.size} dimensions, teacher {self.spec.family} expects {self.spec.action_dim}"
+            )
         kind = "bounds_q99" if "q01" in s and "q99" in s else "bounds_min_max"  # say which bounds these really are
-        self.normalizer = ActionNormalizer(tuple(map(float, lo)), tuple(map(float, hi)), mask=tuple([True] * 6 + [False]), kind=kind)
+        self.normalizer = ActionNormalizer(
+            tuple(map(float, lo)), tuple(map(float, hi)), mask=tuple([True] * 6 + [False]), kind=kind
+        )
 
     def preprocessing_config(self) -> dict[str, Any]:
         """Resize, prompt and tokenization settings plus the action normalization."""
@@ -118,11 +191,14 @@ class SyntheticTeacher(Teacher):
         for cam in self.cameras:
             img = row.images[cam]
             if img.shape[:2] != (S, S):
-                img = np.asarray(Image.fromarray(img).resize((S, S), Image.BILINEAR))
+                img = np.asarray(Image.fromarray(img).resize((S, S), Image.Resampling.BILINEAR))
             out[f"inputs/image_{cam}"] = np.ascontiguousarray(img, dtype=np.uint8)
         ids = _word_tokens(prompt_for(row.task), self.vocab)
         if len(ids) > self.max_tokens:
-            raise TeacherError(f"prompt of episode {row.episode_index} has {len(ids)} tokens, more than max_tokens={self.max_tokens}: {row.task!r}")
+            raise TeacherError(
+                f"prompt of episode {row.episode_index} has {len(ids)} tokens, more than max_tokens={self.max_tokens}: "
+                f"{row.task!r}"
+            )
         tok = np.zeros(self.max_tokens, np.int32)
         tok[: len(ids)] = ids
         out["inputs/token_ids"] = tok

@@ -29,10 +29,11 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..compat import rebuild_rotary
 from ..errors import TeacherError
 from ..fingerprint import combine_hex, digest_json
 from ..schemas import TeacherProvenance
-from .checkpoint import CONFIG_FILE, file_digest, read_config
+from .checkpoint import file_digest, read_config
 
 __all__ = ["KeyMapping", "Source", "UpstreamWeights", "detect_layout", "load_pt", "read_config", "safetensors_keys"]
 
@@ -77,7 +78,9 @@ def safetensors_keys(path: Path) -> dict[str, tuple[int, ...]]:
         with safe_open(str(path), framework="pt") as f:
             return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except (SafetensorError, OSError) as e:
-        raise TeacherError(f"teacher checkpoint {path.parent}: {path.name} is not a readable safetensors file ({e})") from None
+        raise TeacherError(
+            f"teacher checkpoint {path.parent}: {path.name} is not a readable safetensors file ({e})"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -112,8 +115,10 @@ class KeyMapping:
         if wrong:
             k = wrong[0]
             s = self.mapped[k]
-            problems.append(f"{s.file}:{s.key} has shape {tuple(s.shape)}, the model expects {tuple(expected[k])} for {k}"
-                            + (f" ({len(wrong) - 1} more mis-shaped)" if len(wrong) > 1 else ""))
+            problems.append(
+                f"{s.file}:{s.key} has shape {tuple(s.shape)}, the model expects {tuple(expected[k])} for {k}"
+                + (f" ({len(wrong) - 1} more mis-shaped)" if len(wrong) > 1 else "")
+            )
         if missing:
             problems.append(f"missing {missing[0]} (shape {tuple(expected[missing[0]])})"
                             + (f" and {len(missing) - 1} more" if len(missing) > 1 else ""))
@@ -153,8 +158,6 @@ class UpstreamWeights(ABC):
     def _load_model(self) -> nn.Module:
         from safetensors import safe_open
 
-        from .prismatic import _rebuild_rotary
-
         with torch.device("meta"):
             model = self._cast(self._new_model())  # type: ignore[attr-defined]
         dtypes = {k: v.dtype for k, v in model.state_dict().items()}
@@ -172,13 +175,15 @@ class UpstreamWeights(ABC):
             model.load_state_dict(state, strict=True, assign=True)
         finally:
             opened.clear()
-        _rebuild_rotary(model, self.device)
+        rebuild_rotary(model, self.device)
         return model.eval()
 
     def file_digests(self) -> dict[str, str]:
         """xxh3-128 of every weight file, by name relative to the checkpoint."""
         if getattr(self, "_file_digests", None) is None:
-            self._file_digests = {f: file_digest(self.checkpoint / f) for f in sorted(self.weight_files)}  # type: ignore[operator]
+            self._file_digests = {
+                f: file_digest(self.checkpoint / f) for f in sorted(self.weight_files)  # type: ignore[operator]
+            }
         return self._file_digests
 
     def weights_digest(self) -> str:
@@ -189,5 +194,7 @@ class UpstreamWeights(ABC):
         """The resolved config plus ``upstream``: the layout and each weight file's digest."""
         cfg = self.config.model_dump(mode="json")  # type: ignore[attr-defined]
         cfg["upstream"] = {"layout": self.layout, "files": self.file_digests()}
-        return TeacherProvenance(name=self.name, family=self.family, weights_digest=self.weights_digest(),  # type: ignore[attr-defined]
-                                 config=cfg, config_digest=digest_json(cfg))
+        return TeacherProvenance(
+            name=self.name, family=self.family, weights_digest=self.weights_digest(),  # type: ignore[attr-defined]
+            config=cfg, config_digest=digest_json(cfg),
+        )

@@ -49,7 +49,10 @@ _PARTS = ("vision_backbone", "projector", "llm_backbone", "action_model", "ema_d
 def _target(part: str, key: str) -> str | None:
     """The CogactPolicy name of ``key`` in ``part``, or None to report it as ignored."""
     if part == "vision_backbone":
-        for up, ours in (("dino_featurizer.", "vision_backbone.featurizers.dino."), ("siglip_featurizer.", "vision_backbone.featurizers.siglip.")):
+        for up, ours in (
+            ("dino_featurizer.", "vision_backbone.featurizers.dino."),
+            ("siglip_featurizer.", "vision_backbone.featurizers.siglip."),
+        ):
             if key.startswith(up):
                 return ours + key[len(up):]
     elif part == "projector":
@@ -89,22 +92,38 @@ def _llm(shapes: dict[str, tuple[int, ...]], where: str) -> LlmConfig:
         inter = shapes["language_model.model.layers.0.mlp.gate_proj.weight"][0]
         kv = shapes["language_model.model.layers.0.self_attn.k_proj.weight"][0]
     except KeyError as e:
-        raise TeacherError(f"CogACT checkpoint {where}: no llm_backbone {e.args[0].replace('language_model.', 'llm.')}") from None
+        raise TeacherError(
+            f"CogACT checkpoint {where}: no llm_backbone {e.args[0].replace('language_model.', 'llm.')}"
+        ) from None
     layers = len({k.split(".")[3] for k in shapes if k.startswith("language_model.model.layers.")})
     if hidden % LLAMA_HEAD_DIM or kv % LLAMA_HEAD_DIM:
-        raise TeacherError(f"CogACT checkpoint {where}: Llama width {hidden} is not a multiple of Llama-2's head width {LLAMA_HEAD_DIM}")
-    return LlmConfig(vocab_size=vocab, hidden_size=hidden, intermediate_size=inter, num_hidden_layers=layers,
-                     num_attention_heads=hidden // LLAMA_HEAD_DIM, num_key_value_heads=kv // LLAMA_HEAD_DIM, max_position_embeddings=2048)
+        raise TeacherError(
+            f"CogACT checkpoint {where}: Llama width {hidden} is not a multiple of Llama-2's head width "
+            f"{LLAMA_HEAD_DIM}"
+        )
+    return LlmConfig(
+        vocab_size=vocab,
+        hidden_size=hidden,
+        intermediate_size=inter,
+        num_hidden_layers=layers,
+        num_attention_heads=hidden // LLAMA_HEAD_DIM,
+        num_key_value_heads=kv // LLAMA_HEAD_DIM,
+        max_position_embeddings=2048,
+    )
 
 
 def _tokenizer(tokenizer: str | None, where: str) -> Any:
     from transformers import PreTrainedTokenizerFast
 
     if tokenizer is None:
-        raise TeacherError(f"CogACT checkpoint {where} ships no tokenizer: pass --tokenizer DIR, a Llama-2 tokenizer directory "
-                           "with tokenizer.json (e.g. a local copy of meta-llama/Llama-2-7b-hf's tokenizer files)")
+        raise TeacherError(
+            f"CogACT checkpoint {where} ships no tokenizer: pass --tokenizer DIR, a Llama-2 tokenizer directory "
+            "with tokenizer.json (e.g. a local copy of meta-llama/Llama-2-7b-hf's tokenizer files)"
+        )
     if not (Path(tokenizer) / "tokenizer.json").is_file():
-        raise TeacherError(f"--tokenizer {tokenizer}: no tokenizer.json there (a fast Llama-2 tokenizer directory is needed)")
+        raise TeacherError(
+            f"--tokenizer {tokenizer}: no tokenizer.json there (a fast Llama-2 tokenizer directory is needed)"
+        )
     try:
         tok = PreTrainedTokenizerFast.from_pretrained(str(tokenizer))
     except (OSError, ValueError, TypeError) as e:
@@ -123,13 +142,22 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
     where = str(d)
     base = str(raw["vla"].get("base_vlm", ""))
     if "dinosiglip-224px" not in base:
-        raise TeacherError(f"CogACT checkpoint {d}: vla.base_vlm {base!r} is not a DINOv2+SigLIP 224px Prismatic VLM (prism-dinosiglip-224px+7b)")
+        raise TeacherError(
+            f"CogACT checkpoint {d}: vla.base_vlm {base!r} is not a DINOv2+SigLIP 224px Prismatic VLM "
+            "(prism-dinosiglip-224px+7b)"
+        )
     kind = str(raw.get("action_model_type", "DiT-B"))
     size = kind.removeprefix("DiT-")
     if size not in DIT_SIZES:
-        raise TeacherError(f"CogACT checkpoint {d}: action_model_type {kind!r} is not one of {', '.join('DiT-' + s for s in DIT_SIZES)}")
+        raise TeacherError(
+            f"CogACT checkpoint {d}: action_model_type {kind!r} is not one of "
+            f"{', '.join('DiT-' + s for s in DIT_SIZES)}"
+        )
     if int(raw.get("past_action_window_size", 0)) != 0:
-        raise TeacherError(f"CogACT checkpoint {d}: past_action_window_size {raw['past_action_window_size']} (action history) is not supported")
+        raise TeacherError(
+            f"CogACT checkpoint {d}: past_action_window_size {raw['past_action_window_size']} (action history) is not "
+            "supported"
+        )
     found = sorted((d / "checkpoints").glob("*.pt")) if (d / "checkpoints").is_dir() else []
     if len(found) != 1:
         raise TeacherError(f"CogACT checkpoint {d}: expected one checkpoints/*.pt, found "
@@ -142,7 +170,11 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
     unknown = sorted(set(parts) - set(_PARTS))
     missing = [p for p in ("projector", "llm_backbone", "action_model", "vision_backbone") if p not in parts]
     if missing:
-        hint = " (CogACT then takes the towers from the base VLM download, which cachekit cannot fetch)" if "vision_backbone" in missing else ""
+        hint = (
+            " (CogACT then takes the towers from the base VLM download, which cachekit cannot fetch)"
+            if "vision_backbone" in missing
+            else ""
+        )
         raise TeacherError(f"CogACT checkpoint {d}: {rel} has no {', '.join(missing)} weights{hint}")
     use = "ema_diffusion" if ema and "ema_diffusion" in parts else "action_model"
     mapping = KeyMapping()
@@ -152,10 +184,16 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
             continue
         for key, t in parts[part].items():
             if not isinstance(t, torch.Tensor):
-                raise TeacherError(f"CogACT checkpoint {d}: {rel} entry {part}/{key} is a {type(t).__name__}, not a tensor")
+                raise TeacherError(
+                    f"CogACT checkpoint {d}: {rel} entry {part}/{key} is a {type(t).__name__}, not a tensor"
+                )
             name = f"{part}/{key}"
             if part in ("action_model", "ema_diffusion") and part != use:
-                mapping.ignored[name] = "EMA weights used instead (--no-ema for these)" if use == "ema_diffusion" else "--no-ema: the raw weights are used"
+                mapping.ignored[name] = (
+                    "EMA weights used instead (--no-ema for these)"
+                    if use == "ema_diffusion"
+                    else "--no-ema: the raw weights are used"
+                )
                 continue
             target = _target(part, key)
             if target is None:
@@ -166,7 +204,8 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
     shapes = {k: s.shape for k, s in mapping.mapped.items()}
     pos = shapes.get("vision_backbone.featurizers.dino.pos_embed", (1, 256, 0))
     patch = shapes.get("vision_backbone.featurizers.dino.patch_embed.proj.weight", (0, 0, 14, 14))[2]
-    image_size = int(round(pos[1] ** 0.5)) * patch  # 16 x 14 = 224 (base_vlm's 224px); tiny test checkpoints are smaller
+    # 16 x 14 = 224 (base_vlm's 224px); tiny test checkpoints are smaller
+    image_size = int(round(pos[1] ** 0.5)) * patch
     try:
         config = CogactConfig(dtype="bfloat16", image_size=image_size, vision=_towers(shapes, where),
                               llm=_llm(shapes, where), max_prompt_tokens=max_prompt_tokens,
@@ -174,7 +213,9 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
                               action_dim=int(raw.get("action_dim", 7)), dit=dit_config(size))
     except ValueError as e:
         raise TeacherError(f"CogACT checkpoint {d}: cannot describe the model: {str(e).splitlines()[0]}") from None
-    teacher = UpstreamCogactTeacher(config, name=where, tokenizer=_tokenizer(tokenizer, where), checkpoint=d, device=device)
+    teacher = UpstreamCogactTeacher(
+        config, name=where, tokenizer=_tokenizer(tokenizer, where), checkpoint=d, device=device
+    )
     teacher.mapping = mapping
     teacher.weight_files = [rel]
     mapping.check({k: tuple(v.shape) for k, v in teacher.build_model("meta").state_dict().items()}, where)
@@ -182,5 +223,7 @@ def load_cogact(d: Path, *, unnorm_key: str | None = None, tokenizer: str | None
     if stats is not None:
         teacher.statistics = select_statistics(stats[0], unnorm_key, where=where, origin=stats[1])
     elif unnorm_key is not None:
-        raise TeacherError(f"CogACT checkpoint {d}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json")
+        raise TeacherError(
+            f"CogACT checkpoint {d}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json"
+        )
     return teacher

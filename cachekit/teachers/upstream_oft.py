@@ -47,7 +47,8 @@ __all__ = ["UpstreamOftTeacher", "load_openvla_oft"]
 
 INDEX_FILE = "model.safetensors.index.json"
 SUPPORTED_VISION = ("dinosiglip-vit-so-224px",)
-#: Head width of each upstream tower (timm's vit_large_patch14_reg4_dinov2: 1024 / 16; vit_so400m_patch14_siglip_224: 1152 / 16).
+#: Head width of each upstream tower (timm's vit_large_patch14_reg4_dinov2: 1024 / 16; vit_so400m_patch14_siglip_224:
+#: 1152 / 16).
 HEAD_DIM = {"dino": 64, "siglip": 72}
 _DTYPES = {"bfloat16": "bfloat16", "float32": "float32", "float16": "float16"}
 
@@ -70,10 +71,15 @@ def _map_vlm_key(key: str) -> str | None:
 def _component(d: Path, prefix: str) -> Path:
     found = sorted(d.glob(f"{prefix}--*checkpoint.pt"))
     if not found:
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: no {prefix}--*_checkpoint.pt (OFT saves the {prefix.replace('_', ' ')} separately)")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: no {prefix}--*_checkpoint.pt (OFT saves the {prefix.replace('_', ' ')} "
+            "separately)"
+        )
     if len(found) > 1:
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: several {prefix} files ({', '.join(p.name for p in found)}): keep the one "
-                           "of the step you evaluate")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: several {prefix} files ({', '.join(p.name for p in found)}): keep the one "
+            "of the step you evaluate"
+        )
     return found[0]
 
 
@@ -83,16 +89,23 @@ def _shards(d: Path) -> dict[str, str]:
         try:
             weight_map = json.loads((d / INDEX_FILE).read_text())["weight_map"]
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
-            raise TeacherError(f"OpenVLA-OFT checkpoint {d}: {INDEX_FILE} is not a safetensors index ({type(e).__name__}: {e})") from None
+            raise TeacherError(
+                f"OpenVLA-OFT checkpoint {d}: {INDEX_FILE} is not a safetensors index ({type(e).__name__}: {e})"
+            ) from None
         missing = sorted({f for f in weight_map.values() if not (d / f).is_file()})
         if missing:
-            raise TeacherError(f"OpenVLA-OFT checkpoint {d}: {INDEX_FILE} names missing shard(s) {', '.join(missing[:3])}")
+            raise TeacherError(
+                f"OpenVLA-OFT checkpoint {d}: {INDEX_FILE} names missing shard(s) {', '.join(missing[:3])}"
+            )
         return dict(weight_map)
     if (d / "model.safetensors").is_file():
         return dict.fromkeys(safetensors_keys(d / "model.safetensors"), "model.safetensors")
     if (d / "lora_adapter").is_dir():
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: no merged weights (model*.safetensors), only lora_adapter/: merge the "
-                           "adapter into the base model first (OFT's merge_lora_weights_and_save.py); cachekit does not apply LoRA adapters")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: no merged weights (model*.safetensors), only lora_adapter/: merge the "
+            "adapter into the base model first (OFT's merge_lora_weights_and_save.py); cachekit does not apply LoRA "
+            "adapters"
+        )
     raise TeacherError(f"OpenVLA-OFT checkpoint {d}: no weights (neither {INDEX_FILE} nor model.safetensors)")
 
 
@@ -104,11 +117,17 @@ def _towers(shapes: dict[str, tuple[int, ...]], where: str) -> tuple[Any, Any]:
             D, _, patch, _ = shapes[p + "patch_embed.proj.weight"]
             hidden = shapes[p + "blocks.0.mlp.fc1.weight"][0]
         except (KeyError, ValueError):
-            raise TeacherError(f"OpenVLA-OFT checkpoint {where}: no {tower} tower weights "
-                               f"({'vision_backbone.featurizer' if tower == 'dino' else 'vision_backbone.fused_featurizer'}.patch_embed / blocks.0)") from None
+            raise TeacherError(
+                f"OpenVLA-OFT checkpoint {where}: no {tower} tower weights "
+                f"({'vision_backbone.featurizer' if tower == 'dino' else 'vision_backbone.fused_featurizer'}"
+                ".patch_embed / blocks.0)"
+            ) from None
         depth = len({k.split(".")[4] for k in shapes if k.startswith(p + "blocks.")})
         if D % HEAD_DIM[tower]:
-            raise TeacherError(f"OpenVLA-OFT checkpoint {where}: {tower} width {D} is not a multiple of the upstream head width {HEAD_DIM[tower]}")
+            raise TeacherError(
+                f"OpenVLA-OFT checkpoint {where}: {tower} width {D} is not a multiple of the upstream head width "
+                f"{HEAD_DIM[tower]}"
+            )
         dims.append((D, depth, D // HEAD_DIM[tower], hidden, patch))
     (dd, ddep, dh, dhid, dp), (sd, sdep, sh, shid, sp) = dims
     if dp != sp:
@@ -128,14 +147,24 @@ def _llm(text_config: dict[str, Any], where: str) -> LlmConfig:
     from transformers import LlamaConfig
 
     if text_config.get("model_type", "llama") != "llama":
-        raise TeacherError(f"OpenVLA-OFT checkpoint {where}: text_config is a {text_config.get('model_type')!r} model; only Llama backbones are supported")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {where}: text_config is a {text_config.get('model_type')!r} model; only Llama "
+            "backbones are supported"
+        )
     c = LlamaConfig(**{k: v for k, v in text_config.items() if k not in ("architectures", "auto_map")})
     rope = getattr(c, "rope_parameters", None) or {}
     theta = rope.get("rope_theta", getattr(c, "rope_theta", 10000.0)) if isinstance(rope, dict) else 10000.0
-    return LlmConfig(vocab_size=c.vocab_size, hidden_size=c.hidden_size, intermediate_size=c.intermediate_size,
-                     num_hidden_layers=c.num_hidden_layers, num_attention_heads=c.num_attention_heads,
-                     num_key_value_heads=c.num_key_value_heads or c.num_attention_heads,
-                     max_position_embeddings=c.max_position_embeddings, rms_norm_eps=c.rms_norm_eps, rope_theta=float(theta))
+    return LlmConfig(
+        vocab_size=c.vocab_size,
+        hidden_size=c.hidden_size,
+        intermediate_size=c.intermediate_size,
+        num_hidden_layers=c.num_hidden_layers,
+        num_attention_heads=c.num_attention_heads,
+        num_key_value_heads=c.num_key_value_heads or c.num_attention_heads,
+        max_position_embeddings=c.max_position_embeddings,
+        rms_norm_eps=c.rms_norm_eps,
+        rope_theta=float(theta),
+    )
 
 
 class UpstreamOftTeacher(UpstreamWeights, OftTeacher):
@@ -165,9 +194,14 @@ def load_openvla_oft(d: Path, *, unnorm_key: str | None = None, device: str | to
     raw = read_config(d)
     vision = raw.get("vision_backbone_id")
     if vision not in SUPPORTED_VISION:
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: vision_backbone_id {vision!r} is not supported ({', '.join(SUPPORTED_VISION)})")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: vision_backbone_id {vision!r} is not supported "
+            f"({', '.join(SUPPORTED_VISION)})"
+        )
     if not str(raw.get("llm_backbone_id", "")).startswith("llama2"):
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: llm_backbone_id {raw.get('llm_backbone_id')!r} is not a Llama-2 backbone")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: llm_backbone_id {raw.get('llm_backbone_id')!r} is not a Llama-2 backbone"
+        )
     mapping = KeyMapping()
     shapes: dict[str, tuple[int, ...]] = {}
     weight_map = _shards(d)
@@ -184,7 +218,9 @@ def load_openvla_oft(d: Path, *, unnorm_key: str | None = None, device: str | to
         path = _component(d, prefix)
         for key, t in load_pt(path).items():
             if not isinstance(t, torch.Tensor):
-                raise TeacherError(f"OpenVLA-OFT checkpoint {d}: {path.name} entry {key!r} is a {type(t).__name__}, not a tensor")
+                raise TeacherError(
+                    f"OpenVLA-OFT checkpoint {d}: {path.name} entry {key!r} is a {type(t).__name__}, not a tensor"
+                )
             mapping.add(into + _strip_module(key), Source(path.name, key, tuple(t.shape)))
     if (d / "lora_adapter").is_dir():
         for p in sorted((d / "lora_adapter").rglob("*")):
@@ -194,18 +230,31 @@ def load_openvla_oft(d: Path, *, unnorm_key: str | None = None, device: str | to
     where = str(d)
     try:
         head_blocks = len({k.split(".")[3] for k in shapes if k.startswith("action_head.model.mlp_resnet_blocks.")})
-        dtype = _DTYPES.get(str(raw.get("torch_dtype") or raw.get("text_config", {}).get("torch_dtype") or "bfloat16"), "bfloat16")
-        config = OftConfig(dtype=dtype, image_size=int((raw.get("image_sizes") or [224])[0]), vision=_towers(shapes, where),
-                           llm=_llm(dict(raw.get("text_config") or {}), where), max_prompt_tokens=max_prompt_tokens,
-                           action_horizon=action_horizon, action_dim=shapes["action_head.model.fc2.weight"][0],
-                           proprio_dim=shapes["proprio_projector.fc1.weight"][1], head_blocks=head_blocks,
-                           resize="lanczos", center_crop_scale=0.9)
+        dtype = _DTYPES.get(
+            str(raw.get("torch_dtype") or raw.get("text_config", {}).get("torch_dtype") or "bfloat16"), "bfloat16"
+        )
+        config = OftConfig(
+            dtype=dtype,
+            image_size=int((raw.get("image_sizes") or [224])[0]),
+            vision=_towers(shapes, where),
+            llm=_llm(dict(raw.get("text_config") or {}), where),
+            max_prompt_tokens=max_prompt_tokens,
+            action_horizon=action_horizon,
+            action_dim=shapes["action_head.model.fc2.weight"][0],
+            proprio_dim=shapes["proprio_projector.fc1.weight"][1],
+            head_blocks=head_blocks,
+            resize="lanczos",
+            center_crop_scale=0.9,
+        )
     except KeyError as e:
         raise TeacherError(f"OpenVLA-OFT checkpoint {d}: no {e.args[0]} in its component files") from None
     except ValueError as e:
         raise TeacherError(f"OpenVLA-OFT checkpoint {d}: cannot describe the model: {str(e).splitlines()[0]}") from None
     if not (d / "tokenizer.json").is_file():
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: no tokenizer.json (the fine-tuning script saves the processor's tokenizer next to the weights)")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: no tokenizer.json (the fine-tuning script saves the processor's tokenizer "
+            "next to the weights)"
+        )
     try:
         tokenizer = PreTrainedTokenizerFast.from_pretrained(str(d))
     except (OSError, ValueError, TypeError) as e:
@@ -218,5 +267,8 @@ def load_openvla_oft(d: Path, *, unnorm_key: str | None = None, device: str | to
     if found is not None:
         teacher.statistics = select_statistics(found[0], unnorm_key, where=where, origin=found[1])
     elif unnorm_key is not None:
-        raise TeacherError(f"OpenVLA-OFT checkpoint {d}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json nor norm_stats")
+        raise TeacherError(
+            f"OpenVLA-OFT checkpoint {d}: --unnorm-key {unnorm_key!r} given but it has no dataset_statistics.json nor "
+            "norm_stats"
+        )
     return teacher

@@ -48,7 +48,7 @@ def check_widths(layers: Sequence[LayerWidth] | None, blocks: int) -> None:
         raise ValueError(f"llm.layers: num_key_value_heads must divide num_attention_heads (blocks {bad})")
 
 
-def shrink_blocks(lm: nn.Module, llm: Any) -> None:
+def shrink_blocks(lm: Any, llm: Any) -> None:  # lm: a transformers LlamaForCausalLM
     """Give each decoder block of ``lm`` (a ``LlamaForCausalLM``) the width ``llm.widths()`` records.
 
     ``llm`` is the family's ``LlmConfig``. The seven projections are replaced by bias-free
@@ -61,7 +61,11 @@ def shrink_blocks(lm: nn.Module, llm: Any) -> None:
         attn, mlp = layer.self_attn, layer.mlp
         like = {"device": attn.q_proj.weight.device, "dtype": attn.q_proj.weight.dtype, "bias": False}
         q, kv, inter = w.num_attention_heads * hd, w.num_key_value_heads * hd, w.intermediate_size
-        attn.q_proj, attn.k_proj, attn.v_proj = nn.Linear(D, q, **like), nn.Linear(D, kv, **like), nn.Linear(D, kv, **like)
+        attn.q_proj, attn.k_proj, attn.v_proj = (
+            nn.Linear(D, q, **like),
+            nn.Linear(D, kv, **like),
+            nn.Linear(D, kv, **like),
+        )
         attn.o_proj = nn.Linear(q, D, **like)
         attn.num_key_value_groups = w.num_attention_heads // w.num_key_value_heads
         mlp.gate_proj, mlp.up_proj = nn.Linear(D, inter, **like), nn.Linear(D, inter, **like)

@@ -162,12 +162,18 @@ def reference_digests(data: dict[str, np.ndarray]) -> dict[str, tuple[int, int, 
 # -- cachekit specs -------------------------------------------------------------------------------
 
 
-def specs(hidden: str, frames: str, chunk_rows: int, shard_rows: int) -> list[Any]:
-    """cachekit ArraySpecs; ``hidden`` in {none, zstd}, ``frames`` in {none, lz4}.
+def specs(
+    hidden: str, frames: str, chunk_rows: int, shard_rows: int, data: dict[str, np.ndarray] | None = None
+) -> list[Any]:
+    """cachekit ArraySpecs; ``hidden`` in {none, zstd}, ``frames`` in {none, lz4, auto}.
 
     As docs/format.md lays a cache out: rows of >= 16 KiB (hidden, frames) in ``chunk_rows`` chunks;
-    the small arrays (tokens, actions, index) one chunk per shard, uncompressed.
+    the small arrays (tokens, actions, index) one chunk per shard, uncompressed. ``auto`` (what
+    ``cachekit build`` does for frames) is resolved as the build resolves it, by
+    :func:`cachekit.codecs.choose_codec` on the first ``AUTO_SAMPLE_ROWS`` rows of ``data``.
     """
+    from cachekit.build import AUTO_SAMPLE_ROWS
+    from cachekit.codecs import choose_codec
     from cachekit.schemas import ArraySpec, CodecSpec
 
     codec = {
@@ -178,9 +184,75 @@ def specs(hidden: str, frames: str, chunk_rows: int, shard_rows: int) -> list[An
     out = []
     for name, (shape, dt, mdt) in LAYOUT.items():
         big = int(np.prod(shape, dtype=np.int64)) * dt.itemsize >= 16 * 1024
-        c = codec[hidden] if name == "teacher/hidden" else codec[frames] if name in FRAMES else codec["none"]
-        out.append(ArraySpec(name=name, dtype=mdt, row_shape=shape, chunk_rows=chunk_rows if big else shard_rows, codec=c))
+        if name in FRAMES and frames == "auto":
+            if data is None:
+                raise ValueError("frames 'auto' needs the data to measure")
+            c = choose_codec(data[name][: min(AUTO_SAMPLE_ROWS, shard_rows)], chunk_rows).chosen
+        else:
+            c = codec[hidden] if name == "teacher/hidden" else codec[frames] if name in FRAMES else codec["none"]
+        out.append(
+            ArraySpec(name=name, dtype=mdt, row_shape=shape, chunk_rows=chunk_rows if big else shard_rows, codec=c)
+        )
     return out
+
+
+def codec_label(spec_list: list[Any]) -> str:
+    """``frames none, hidden none``: the codecs a spec list stores frames and hidden states with."""
+
+    def one(c: Any) -> str:
+        return (
+            c.name
+            if c.name == "none"
+            else f"{c.name}-{c.level or 'default'}" + (f"/{c.shuffle}" if c.name.startswith("blosc") else "")
+        )
+
+    by = {s.name: s.codec for s in spec_list}
+    return f"frames {one(by[FRAMES[0]])}, hidden {one(by['teacher/hidden'])}"
+
+
+def touch(x: Any) -> int:
+    """What a trainer does to a delivered array, reduced to its cheapest form: read every byte once
+    (xxh3-64 over the array's memory, which releases the GIL). A memmap view and a copy then cost
+    what reading their bytes costs, not what creating them costs."""
+    a = np.asarray(x)
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    return xxhash.xxh3_64_intdigest(a.reshape(-1).view(np.uint8)) if a.size else 0
+
+
+def resident_fraction(path: str) -> float:
+    """Share of the pages of every file under ``path`` that are in the page cache now (mincore(2)),
+    to show that a warm-cache benchmark read from a warm cache."""
+    import ctypes
+    import mmap
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    page = mmap.PAGESIZE
+    files = [path] if os.path.isfile(path) else [os.path.join(r, f) for r, _, fs in os.walk(path) for f in fs]
+    total = resident = 0
+    for f in files:
+        size = os.path.getsize(f)
+        if size == 0:
+            continue
+        with open(f, "rb") as fh:
+            mm = mmap.mmap(fh.fileno(), size, prot=mmap.PROT_READ)
+            view = np.frombuffer(mm, dtype=np.uint8)
+            try:
+                n = (size + page - 1) // page
+                vec = np.zeros(n, np.uint8)
+                if (
+                    libc.mincore(
+                        ctypes.c_void_p(view.ctypes.data), ctypes.c_size_t(size), ctypes.c_void_p(vec.ctypes.data)
+                    )
+                    != 0
+                ):
+                    raise OSError(ctypes.get_errno(), "mincore failed", f)
+                resident += int(np.count_nonzero(vec & 1))
+                total += n
+            finally:
+                del view
+                mm.close()
+    return resident / total if total else 1.0
 
 
 def provenance(rows: int, shard_rows: int) -> Any:
@@ -188,19 +260,34 @@ def provenance(rows: int, shard_rows: int) -> Any:
     from cachekit.schemas import BuildConfig, DatasetProvenance, Provenance, TeacherProvenance
 
     return Provenance(
-        dataset=DatasetProvenance(repo_id="bench/synthetic", codebase_version="v3.0", fps=10, total_frames=rows, key_map={}, action_horizon=8),
-        teacher=TeacherProvenance(name="bench", family="synthetic-oft", weights_digest="0" * 32, config={}, config_digest="0" * 32),
-        preprocessing={}, build=BuildConfig(shard_rows=shard_rows, batch_size=shard_rows, num_workers=0),
-        software={}, created_at="bench",
+        dataset=DatasetProvenance(
+            repo_id="bench/synthetic", codebase_version="v3.0", fps=10, total_frames=rows, key_map={}, action_horizon=8
+        ),
+        teacher=TeacherProvenance(
+            name="bench", family="synthetic-oft", weights_digest="0" * 32, config={}, config_digest="0" * 32
+        ),
+        preprocessing={},
+        build=BuildConfig(shard_rows=shard_rows, batch_size=shard_rows, num_workers=0),
+        software={},
+        created_at="bench",
     )
 
 
-def write_cachekit(path: str, data: dict[str, np.ndarray], spec_list: list[Any], shard_rows: int, threads: int = 2) -> Any:
+def write_cachekit(
+    path: str, data: dict[str, np.ndarray], spec_list: list[Any], shard_rows: int, threads: int = 2
+) -> Any:
     """Build a cachekit cache at ``path`` from ``data`` (the public writer API); returns the manifest."""
     from cachekit.writer import CacheWriter
 
     rows = len(data[NAMES[0]])
-    with CacheWriter.create(path, arrays=spec_list, rows=rows, shard_rows=shard_rows, provenance=provenance(rows, shard_rows), threads=threads) as w:
+    with CacheWriter.create(
+        path,
+        arrays=spec_list,
+        rows=rows,
+        shard_rows=shard_rows,
+        provenance=provenance(rows, shard_rows),
+        threads=threads,
+    ) as w:
         for s in w.pending_shards():
             a, b = w.shard_range(s)
             w.submit_shard(s, {k: v[a:b] for k, v in data.items()}, source_digest="0" * 32)
@@ -276,13 +363,16 @@ def machine() -> str:
     import numpy
     import zarr
 
-    return f"{model}, {os.cpu_count()} CPUs, {mem:.0f} GiB RAM; python {platform.python_version()}, numpy {numpy.__version__}, zarr {zarr.__version__}"
+    return (
+        f"{model}, {os.cpu_count()} CPUs, {mem:.0f} GiB RAM; "
+        f"python {platform.python_version()}, numpy {numpy.__version__}, zarr {zarr.__version__}"
+    )
 
 
 def table(rows: list[list[str]], header: list[str]) -> str:
     """A GitHub-flavoured markdown table."""
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    fmt = lambda r: "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
+    fmt = lambda r: "| " + " | ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)) + " |"  # noqa: E731
     return "\n".join([fmt(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(fmt, rows)])
 
 
@@ -304,6 +394,21 @@ class Result:
     @property
     def best(self) -> float:
         return min(self.times)
+
+    @property
+    def median(self) -> float:
+        """Median run time (the middle of the sorted times; the mean of the two middle ones)."""
+        t = sorted(self.times)
+        return (t[(len(t) - 1) // 2] + t[len(t) // 2]) / 2
+
+    @property
+    def median_rows_per_s(self) -> float:
+        return self.rows / self.median
+
+    @property
+    def spread_rows_per_s(self) -> tuple[float, float]:
+        """(slowest, fastest) run in rows/s."""
+        return self.rows / max(self.times), self.rows / min(self.times)
 
     @property
     def rows_per_s(self) -> float:

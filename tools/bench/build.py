@@ -7,9 +7,12 @@
 2. forward alone: teacher.forward over the same prepared batches, held in memory beforehand;
 3. the full build (fresh output), same batches.
 
-Prints each wall time and build / max(decode, forward); the target is <= 1.05: the build's
-overlap of decode, teacher and writing hides everything but the slower stage. Times exclude
-interpreter start-up and imports (all three run in this process after a warm-up).
+The three run side by side in each of ``--rounds`` rounds (default 3), so outside load on a shared
+machine hits them alike; prints each round's wall times and build / max(decode, forward), and the
+median and range of that ratio; the target is <= 1.05: the build's overlap of decode, teacher and
+writing hides everything but the slower stage. Times exclude interpreter start-up and imports (all
+run in this process). ``--phases``: one more build under cProfile, the time of each phase (teacher
+load, dataset open and checks, codec auto, store creation, the loop, sealing).
 """
 
 from __future__ import annotations
@@ -23,12 +26,12 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import torch  # noqa: E402
+import torch
 
-from cachekit.build import BuildOptions, _batches, build  # noqa: E402
-from cachekit.source import PreparedRows, collate_rows, open_source  # noqa: E402
-from cachekit.teachers import load_teacher  # noqa: E402
-from cachekit.toy import make_toy_dataset  # noqa: E402
+from cachekit.build import BuildOptions, _batches, build
+from cachekit.source import PreparedRows, collate_rows, open_source
+from cachekit.teachers import load_teacher
+from cachekit.toy import make_toy_dataset
 
 
 def main() -> None:
@@ -39,6 +42,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--shard-rows", type=int, default=64)
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--phases", action="store_true", help="then one more build under cProfile: time per phase")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of (decode alone, forward alone, build); default 3")
     a = ap.parse_args()
     work = Path(a.workdir or tempfile.mkdtemp(prefix="cachekit-bench-build-"))
     ds = work / "toy"
@@ -50,31 +55,61 @@ def main() -> None:
     plan = _batches(range(-(-source.rows // a.shard_rows)), a.shard_rows, source.rows, a.batch_size)
 
     def loader() -> torch.utils.data.DataLoader:
-        return torch.utils.data.DataLoader(PreparedRows(source, teacher), batch_sampler=[i for _, i in plan], num_workers=a.workers,
-                                           collate_fn=collate_rows, prefetch_factor=4 if a.workers else None,
-                                           multiprocessing_context="spawn" if a.workers else None)
+        return torch.utils.data.DataLoader(
+            PreparedRows(source, teacher),
+            batch_sampler=[i for _, i in plan],
+            num_workers=a.workers,
+            collate_fn=collate_rows,
+            prefetch_factor=4 if a.workers else None,
+            multiprocessing_context="spawn" if a.workers else None,
+        )
 
-    t0 = time.perf_counter()
-    batches = [{k: torch.from_numpy(v) for k, v in b.items() if k.startswith("inputs/")} for b in loader()]
-    t_decode = time.perf_counter() - t0
-    teacher.forward(batches[0])
-    t0 = time.perf_counter()
-    for b in batches:
-        teacher.forward(b)
-    t_forward = time.perf_counter() - t0
-    del batches
     out = work / "cache.zarr"
-    shutil.rmtree(out, ignore_errors=True)
-    t0 = time.perf_counter()
-    build(BuildOptions(dataset=str(ds), teacher=a.teacher, out=str(out), batch_size=a.batch_size, shard_rows=a.shard_rows,
-                       num_workers=a.workers, progress=False), log=lambda s: None)
-    t_build = time.perf_counter() - t0
-    slower = max(t_decode, t_forward)
-    print(f"rows {source.rows}, teacher {a.teacher}, workers {a.workers}, batch {a.batch_size}, shard rows {a.shard_rows}")
-    print(f"{'stage':22} {'wall s':>8} {'rows/s':>8}")
-    for name, t in (("decode+prepare alone", t_decode), ("forward alone", t_forward), ("build (all stages)", t_build)):
-        print(f"{name:22} {t:8.2f} {source.rows / t:8.1f}")
-    print(f"build / max(decode, forward) = {t_build / slower:.3f}   (target <= 1.05)")
+    opts = BuildOptions(dataset=str(ds), teacher=a.teacher, out=str(out), batch_size=a.batch_size,
+                        shard_rows=a.shard_rows, num_workers=a.workers, progress=False)
+    rounds: list[tuple[float, float, float]] = []
+    for _ in range(a.rounds):  # each round measures all three side by side: outside load hits them alike
+        t0 = time.perf_counter()
+        batches = [{k: torch.from_numpy(v) for k, v in b.items() if k.startswith("inputs/")} for b in loader()]
+        t_decode = time.perf_counter() - t0
+        teacher.forward(batches[0])
+        t0 = time.perf_counter()
+        for b in batches:
+            teacher.forward(b)
+        t_forward = time.perf_counter() - t0
+        del batches
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        build(opts, log=lambda s: None)
+        rounds.append((t_decode, t_forward, time.perf_counter() - t0))
+    print(
+        f"rows {source.rows}, teacher {a.teacher}, workers {a.workers}, batch {a.batch_size}, shard rows {a.shard_rows}"
+    )
+    print(f"{'round':6} {'decode+prepare alone s':>23} {'forward alone s':>16} {'build s':>8} {'build / max':>12}")
+    ratios = []
+    for i, (t_decode, t_forward, t_build) in enumerate(rounds, 1):
+        ratios.append(t_build / max(t_decode, t_forward))
+        print(f"{i:<6} {t_decode:23.2f} {t_forward:16.2f} {t_build:8.2f} {ratios[-1]:12.3f}")
+    ratios.sort()
+    median = (ratios[(len(ratios) - 1) // 2] + ratios[len(ratios) // 2]) / 2
+    print(f"build / max(decode, forward): median {median:.3f}, range {ratios[0]:.3f}-{ratios[-1]:.3f} (target <= 1.05)")
+    if a.phases:  # where a build's fixed costs go: one more build under cProfile (main thread)
+        import cProfile
+        import pstats
+
+        shutil.rmtree(out, ignore_errors=True)
+        prof = cProfile.Profile()
+        t0 = time.perf_counter()
+        prof.runcall(build, opts, log=lambda s: None)
+        total = time.perf_counter() - t0
+        stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+        phases = {"load_teacher": "teacher load", "open_source": "dataset open + checks",
+                  "choose_codecs": "codec auto (sample rows)", "create": "store creation",
+                  "_run": "decode + forward + write loop", "finish": "finish (seal)"}
+        print(f"\nphases of one more build under cProfile ({total:.2f} s, main thread; cumulative s):")
+        for (file, _line, fn), row in stats.items():
+            if fn in phases and "cachekit" in file:
+                print(f"  {phases[fn]:32} {row[3]:7.2f}  ({fn}, {Path(file).name})")
 
 
 if __name__ == "__main__":

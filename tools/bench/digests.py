@@ -9,21 +9,25 @@ Candidates: python-xxhash, ry (``ry.xxhash``), hashcodecs. Run it in a scratch v
     python -m venv /tmp/hashvenv && /tmp/hashvenv/bin/pip install numpy xxhash ry hashcodecs
     /tmp/hashvenv/bin/python tools/bench/digests.py
 """
-import sys, time, threading, statistics
+import statistics
+import threading
+import time
+
 import numpy as np
 import xxhash
 
 cands = {}
 cands[f"xxhash {xxhash.VERSION} xxh3_64_intdigest"] = xxhash.xxh3_64_intdigest
 try:
-    import ry.xxhash as rx
     import ry
+    import ry.xxhash as rx
     cands[f"ry {ry.__version__} xxh3_64_intdigest"] = rx.xxh3_64_intdigest
 except ImportError:
     pass
 try:
-    import hashcodecs
     from importlib.metadata import version
+
+    import hashcodecs
     cands[f"hashcodecs {version('hashcodecs')} xxh3_64"] = hashcodecs.xxh3_64
 except ImportError:
     pass
@@ -45,8 +49,10 @@ def run(h, rows, threads, reps):
                 h(r)
     ts = [threading.Thread(target=work, args=(p,)) for p in parts]
     t = time.perf_counter()
-    for x in ts: x.start()
-    for x in ts: x.join()
+    for x in ts:
+        x.start()
+    for x in ts:
+        x.join()
     return time.perf_counter() - t
 
 for row_bytes, n in ((458752, 64), (150528, 192), (3072, 8192)):
@@ -59,4 +65,8 @@ for row_bytes, n in ((458752, 64), (150528, 192), (3072, 8192)):
             ws = [run(h, rows, threads, reps) for _ in range(5)]
             gbs = [buf.nbytes * reps / w / 1e9 for w in ws]
             res[threads] = (statistics.median(gbs), min(gbs), max(gbs))
-        print(f"| {name} | {row_bytes:,} B | {res[1][0]:.1f} ({res[1][1]:.1f}-{res[1][2]:.1f}) | {res[2][0]:.1f} ({res[2][1]:.1f}-{res[2][2]:.1f}) | {res[2][0]/res[1][0]:.2f}x |", flush=True)
+        print(
+            f"| {name} | {row_bytes:,} B | {res[1][0]:.1f} ({res[1][1]:.1f}-{res[1][2]:.1f}) | {res[2][0]:.1f} "
+            f"({res[2][1]:.1f}-{res[2][2]:.1f}) | {res[2][0] / res[1][0]:.2f}x |",
+            flush=True,
+        )

@@ -1,9 +1,10 @@
 """Pruning importance: time and peak memory of the Taylor scores vs one forward+backward of the same rows.
 
-    ./dev run python tools/bench/prune.py                                   # toy-oft, calibration rows from a real cache
+    ./dev run python tools/bench/prune.py               # toy-oft, calibration rows from a real cache
     ./dev run python tools/bench/prune.py --teacher toy-cogact --rounds 5
-    ./dev run python tools/bench/prune.py --config toy-oft --width 512 --calib 32   # wider random backbone: compute-bound
-    ./dev run python tools/bench/prune.py --config oft-7b --device cuda --calib 512 --rounds 1 --repeats 1   # the GPU step
+    ./dev run python tools/bench/prune.py --config toy-oft --width 512 --calib 32  # wider backbone: compute-bound
+    # the GPU step:
+    ./dev run python tools/bench/prune.py --config oft-7b --device cuda --calib 512 --rounds 1 --repeats 1
 
 Two variants, each in a fresh process per round (so peak memory is its own), rounds interleaved:
 
@@ -15,7 +16,8 @@ Two variants, each in a fresh process per round (so peak memory is its own), rou
 
 Both compute on the same rows, read into memory before the timed pass (so the shared machine's I/O
 noise stays out; the read time is printed on its own): from a cache built by the teacher
-(``--teacher``: a preset or checkpoint; the cache is built once in ``--workdir``), or, with ``--config`` (a real-size family
+(``--teacher``: a preset or checkpoint; the cache is built once in ``--workdir``), or, with ``--config``
+(a real-size family
 config with seeded random weights made on the device, for GPU timing without a checkpoint), from
 rows of the toy dataset prepared by the teacher and held in memory. Each process does one untimed
 warm-up batch first, then ``--repeats`` timed passes. Printed: median, best and range of the passes, the
@@ -39,7 +41,7 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import torch  # noqa: E402
+import torch
 
 
 class MemoryRows:
@@ -64,8 +66,14 @@ def random_teacher(config: str, device: str, width: int | None = None):
     t = load_teacher(config)
     if width:
         cfg = t.config
-        llm = cfg.llm.model_copy(update={"hidden_size": width, "intermediate_size": 4 * width, "num_attention_heads": width // 32,
-                                         "num_key_value_heads": width // 32})
+        llm = cfg.llm.model_copy(
+            update={
+                "hidden_size": width,
+                "intermediate_size": 4 * width,
+                "num_attention_heads": width // 32,
+                "num_key_value_heads": width // 32,
+            }
+        )
         t = type(t)(cfg.model_copy(update={"llm": llm}), name=f"{config}-w{width}", tokenizer=t.tokenizer)
     t.device = torch.device(device)
     model = t._cast(t.build_model("meta")).to_empty(device=device)  # cast on meta: no float32 copy of a 7B model
@@ -78,7 +86,7 @@ def random_teacher(config: str, device: str, width: int | None = None):
                 p.zero_()
             else:
                 p.normal_(0.0, 0.02, generator=g)
-        for name, b in model.named_buffers():
+        for _name, b in model.named_buffers():
             b.zero_()
     _rebuild_rotary(model, t.device)
     t._model = model.eval()
@@ -92,8 +100,12 @@ def prepared_rows(teacher, dataset: Path, rows: int, batch_size: int) -> MemoryR
     teacher.bind(source.role_stats())
     if source.rows < rows:
         raise SystemExit(f"the toy dataset has {source.rows} rows, fewer than --calib {rows}: raise --episodes")
-    loader = torch.utils.data.DataLoader(PreparedRows(source, teacher), batch_sampler=[list(range(i, min(rows, i + batch_size)))
-                                         for i in range(0, rows, batch_size)], collate_fn=collate_rows, num_workers=0)
+    loader = torch.utils.data.DataLoader(
+        PreparedRows(source, teacher),
+        batch_sampler=[list(range(i, min(rows, i + batch_size))) for i in range(0, rows, batch_size)],
+        collate_fn=collate_rows,
+        num_workers=0,
+    )
     keep = [a.name for a in teacher.spec.arrays if a.name.startswith("inputs/")] + ["targets/actions"]
     return MemoryRows([{k: torch.from_numpy(b[k]) for k in keep} for b in loader])
 
@@ -112,7 +124,9 @@ def child(a: argparse.Namespace) -> None:
     else:
         teacher = load_teacher(str(Path(a.workdir) / "teacher"))
         teacher.device = torch.device(a.device)
-        cached = CacheDataset(str(Path(a.workdir) / "cache"), arrays=criterion_arrays(teacher, "action-taylor")).subset(a.calib, 0)
+        cached = CacheDataset(str(Path(a.workdir) / "cache"), arrays=criterion_arrays(teacher, "action-taylor")).subset(
+            a.calib, 0
+        )
         t0 = time.perf_counter()
         data = MemoryRows([cached.fetch(list(range(len(cached))))])  # read once, outside the timed passes
         read_secs = time.perf_counter() - t0
@@ -121,7 +135,9 @@ def child(a: argparse.Namespace) -> None:
     model_bytes = sum(p.numel() * p.element_size() for p in model.parameters())
     cuda = teacher.device.type == "cuda"
     gen = torch.Generator().manual_seed(0)
-    loss_of = (lambda b: teacher.loss(b, generator=gen, repeats=a.draws)) if teacher.family == "cogact" else teacher.loss
+    loss_of = (
+        (lambda b: teacher.loss(b, generator=gen, repeats=a.draws)) if teacher.family == "cogact" else teacher.loss
+    )
 
     def baseline(rows) -> None:
         for p in model.parameters():
@@ -151,23 +167,45 @@ def child(a: argparse.Namespace) -> None:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     peak = torch.cuda.max_memory_allocated() if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(json.dumps({"variant": a.child, "seconds": times, "peak_bytes": peak, "peak_kind": "cuda allocated" if cuda else "RSS",
-                      "model_bytes": model_bytes, "rows": len(data), "cache_read_seconds": read_secs, "device": torch.cuda.get_device_name() if cuda else "cpu"}))
+    print(
+        json.dumps(
+            {
+                "variant": a.child,
+                "seconds": times,
+                "peak_bytes": peak,
+                "peak_kind": "cuda allocated" if cuda else "RSS",
+                "model_bytes": model_bytes,
+                "rows": len(data),
+                "cache_read_seconds": read_secs,
+                "device": torch.cuda.get_device_name() if cuda else "cpu",
+            }
+        )
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--teacher", default="toy-oft", help="preset or checkpoint whose cache gives the rows (default toy-oft)")
-    ap.add_argument("--config", help="instead: a preset config (oft-7b, cogact-7b) with random weights on --device, rows in memory")
+    ap.add_argument(
+        "--teacher", default="toy-oft", help="preset or checkpoint whose cache gives the rows (default toy-oft)"
+    )
+    ap.add_argument(
+        "--config", help="instead: a preset config (oft-7b, cogact-7b) with random weights on --device, rows in memory"
+    )
     ap.add_argument("--episodes", type=int, default=4, help="toy episodes (~16 rows each; default 4)")
     ap.add_argument("--calib", type=int, default=48, help="calibration rows (default 48)")
     ap.add_argument("--batch-size", type=int, default=8, help="rows per backward (default 8)")
     ap.add_argument("--draws", type=int, default=4, help="CogACT diffusion draws per row (default 4)")
-    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of both variants, a process each (default 3)")
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="interleaved rounds of both variants, a process each (default 3)"
+    )
     ap.add_argument("--repeats", type=int, default=3, help="timed passes per process after its warm-up (default 3)")
-    ap.add_argument("--width", type=int, help="with --config: widen the backbone to this D (heads of 32) so compute dominates")
+    ap.add_argument(
+        "--width", type=int, help="with --config: widen the backbone to this D (heads of 32) so compute dominates"
+    )
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads per process (default 1: the build's setting)")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads per process (default 1: the build's setting)"
+    )
     ap.add_argument("--workdir", help="keeps the toy dataset, teacher and cache between runs (default: a new temp dir)")
     ap.add_argument("--child", choices=["baseline", "importance"], help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -184,11 +222,38 @@ def main() -> None:
         from cachekit.teachers import load_teacher, save_teacher
 
         save_teacher(load_teacher(a.teacher), work / "teacher", overwrite=True)
-        build(BuildOptions(dataset=str(work / "toy"), teacher=str(work / "teacher"), out=str(work / "cache"), num_workers=0,
-                           progress=False), log=lambda s: None)
-    print(f"load {os.getloadavg()}; {a.config or a.teacher} on {a.device}, {a.calib} rows, batch {a.batch_size}", flush=True)
-    args = [sys.executable, __file__, "--workdir", str(work), "--calib", str(a.calib), "--batch-size", str(a.batch_size),
-            "--draws", str(a.draws), "--device", a.device, "--threads", str(a.threads), "--repeats", str(a.repeats)]
+        build(
+            BuildOptions(
+                dataset=str(work / "toy"),
+                teacher=str(work / "teacher"),
+                out=str(work / "cache"),
+                num_workers=0,
+                progress=False,
+            ),
+            log=lambda s: None,
+        )
+    print(
+        f"load {os.getloadavg()}; {a.config or a.teacher} on {a.device}, {a.calib} rows, batch {a.batch_size}",
+        flush=True,
+    )
+    args = [
+        sys.executable,
+        __file__,
+        "--workdir",
+        str(work),
+        "--calib",
+        str(a.calib),
+        "--batch-size",
+        str(a.batch_size),
+        "--draws",
+        str(a.draws),
+        "--device",
+        a.device,
+        "--threads",
+        str(a.threads),
+        "--repeats",
+        str(a.repeats),
+    ]
     args += (["--config", a.config] if a.config else []) + (["--width", str(a.width)] if a.width else [])
     res: dict[str, list[dict]] = {"baseline": [], "importance": []}
     for _ in range(a.rounds):

@@ -7,17 +7,22 @@ What it measures
     ``inputs/image_primary`` and ``inputs/image_wrist`` (224, 224, 3) uint8 (rendered-looking scenes:
     gradients, shaded discs, mild noise), ``inputs/token_ids`` (64,) int32, ``targets/actions`` (8, 7)
     float32 and three int64 index columns. The same rows are written once in every format; then
-    every reader makes one untimed warm-up pass (warm page cache) and ``--repeats`` timed sequential
-    passes in this one process, interleaved in rounds (one pass of each reader per round) so that
-    outside load hits all readers alike. The best pass is reported as rows/s and GB/s of logical row
-    bytes (760 KB/row), with the process CPU time of that pass (all threads). Every pass must deliver
-    every row, and rows 0, N/2 and N-1 of every array must match the source bit for bit (xxh3-64 of
-    the bytes), so no reader is timed reading nothing.
+    every reader makes one untimed warm-up pass and ``--repeats`` timed sequential passes in this
+    one process, interleaved in rounds (one pass of each reader per round) so that outside load
+    hits all readers alike. The page cache is checked after the warm-up and after the last round
+    (mincore(2) over every stored file: the share of resident pages), not assumed. The consumer
+    reads every delivered byte (xxh3-64 over each delivered array, as cheap as reading gets), so a
+    memmap view and a copy are compared by what a trainer pays for them. Reported: median rows/s
+    and GB/s of logical row bytes (760 KB/row) with the slowest and fastest pass, CPU time per pass
+    (all threads), and ratios taken per round (both passes of one round) as median and range.
+    Every pass must deliver every row, and rows 0, N/2 and N-1 of every array must match the
+    source bit for bit (xxh3-64 of the bytes), so no reader is timed reading nothing.
 
     Readers (all deliver numpy arrays in process memory):
       ck-<variant>         cachekit ``CacheReader.read_shard`` over all shards, verify=True (default)
       ck-<variant>-noverify the same with verify=False
-      memmap               one .npy per array, np.load(mmap_mode="r"), np.array copy per batch
+      memmap               one .npy per array, np.load(mmap_mode="r"), views per batch (the fastest consumer:
+                           no copy, the probe reads the mapped bytes)
       zarr-<variant>       zarr-python ``zarr.open_array(store, path=name)[start:stop]`` per shard
       ts-<variant>         TensorStore zarr3 driver on the same store, all arrays of a shard in flight
       mds                  MDSWriter (no compression, ndarray encodings) + StreamingDataset (local)
@@ -28,9 +33,11 @@ What it measures
 
     cachekit variants (hidden and frames in ``--chunk-rows`` chunks; the small arrays one chunk per
     shard, uncompressed, as docs/format.md lays a cache out):
+      auto   hidden none,       frames as `cachekit build` chooses them (codec ``auto``, resolved by
+                                cachekit.codecs.choose_codec on the first 64 rows): the headline row;
+                                a variant that auto resolves to is not run a second time
       none   hidden none,       frames none                      (CodecSpec's default everywhere)
-      lz4    hidden none,       frames blosc-lz4 level 5, shuffle none   (what `cachekit build`
-                                writes today: the teachers' frame codec, docs/format.md)
+      lz4    hidden none,       frames blosc-lz4 level 5, shuffle none   (the frame default before auto)
       zstd   hidden zstd lvl 3, frames none
 
     The peers store bf16 as its uint16 bits (none of them has a bf16 type); batches are
@@ -38,7 +45,7 @@ What it measures
 
 How to run
     ./dev run python -m pip install --no-deps -r tools/bench/requirements.txt   # MDS
-    ./dev bench read                  # defaults: 2000 rows, ~3-4 min
+    ./dev bench read                  # defaults: 2000 rows, 5 rounds, ~6-8 min
     ./dev bench read --rows 512 --only ck-none,memmap,ts-none
     ./dev bench read --profile ck-none   # cProfile of one pass
 
@@ -59,7 +66,7 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -67,9 +74,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-import _common as C  # noqa: E402
+import _common as C
 
-VARIANTS = {"none": ("none", "none"), "lz4": ("none", "lz4"), "zstd": ("zstd", "none")}
+VARIANTS = {"none": ("none", "none"), "lz4": ("none", "lz4"), "zstd": ("zstd", "none"), "auto": ("none", "auto")}
 
 
 # -- delivery check -------------------------------------------------------------------------------
@@ -85,6 +92,7 @@ class Probe:
         self.n = 0
         self.nbytes = 0
         self.kind = ""  # how the first batch's teacher/hidden was delivered (C.delivery)
+        self.sink = 0  # xor of C.touch over every delivered array: every byte read once
         self.seen: dict[str, list[int | None]] = {k: [None, None, None] for k in C.NAMES}
 
     def batch(self, start: int, arrays: dict[str, np.ndarray]) -> None:
@@ -93,6 +101,7 @@ class Probe:
             self.kind = C.delivery(arrays["teacher/hidden"])
         for k in C.NAMES:
             self.nbytes += arrays[k].nbytes
+            self.sink ^= C.touch(arrays[k])  # the consumer reads every delivered byte, as a trainer does
         for r, slot in self.want.items():
             if start <= r < start + n:
                 for k in C.NAMES:
@@ -104,6 +113,7 @@ class Probe:
             self.kind = C.delivery(arrays["teacher/hidden"])
         for k in C.NAMES:
             self.nbytes += np.asarray(arrays[k]).nbytes
+            self.sink ^= C.touch(arrays[k])
         slot = self.want.get(i)
         if slot is not None:
             for k in C.NAMES:
@@ -121,7 +131,9 @@ class Probe:
             raise AssertionError(f"{name}: delivered {self.n} rows, expected {self.rows}")
         for k in C.NAMES:
             if tuple(self.seen[k]) != ref[k]:
-                raise AssertionError(f"{name}: rows 0/N/2/N-1 of {k} differ from the source: {self.seen[k]} != {ref[k]}")
+                raise AssertionError(
+                    f"{name}: rows 0/N/2/N-1 of {k} differ from the source: {self.seen[k]} != {ref[k]}"
+                )
 
 
 def _peer_view(k: str, v: np.ndarray) -> np.ndarray:
@@ -140,7 +152,7 @@ def _unflat(d: dict[str, Any], suffix: str = "") -> dict[str, Any]:
 
 def build_cachekit(path: str, data: dict[str, np.ndarray], variant: str, a: argparse.Namespace) -> None:
     hidden, frames = VARIANTS[variant]
-    C.write_cachekit(path, data, C.specs(hidden, frames, a.chunk_rows, a.shard_rows), a.shard_rows)
+    C.write_cachekit(path, data, C.specs(hidden, frames, a.chunk_rows, a.shard_rows, data), a.shard_rows)
 
 
 def pass_cachekit(path: str, verify: bool, rows: int) -> Callable[[], Probe]:
@@ -178,7 +190,10 @@ def pass_tensorstore(path: str, rows: int, shard_rows: int) -> Callable[[], Prob
     import tensorstore as ts
 
     def run() -> Probe:
-        arrs = {k: ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": f"{path}/{k}"}}, read=True).result() for k in C.NAMES}
+        arrs = {
+            k: ts.open({"driver": "zarr3", "kvstore": {"driver": "file", "path": f"{path}/{k}"}}, read=True).result()
+            for k in C.NAMES
+        }
         p = Probe(rows)
         for start in range(0, rows, shard_rows):
             stop = min(start + shard_rows, rows)
@@ -201,7 +216,7 @@ def pass_memmap(path: str, rows: int, shard_rows: int) -> Callable[[], Probe]:
         p = Probe(rows)
         for start in range(0, rows, shard_rows):
             stop = min(start + shard_rows, rows)
-            p.batch(start, {k: np.array(m[start:stop]) for k, m in mm.items()})  # touches every byte
+            p.batch(start, {k: m[start:stop] for k, m in mm.items()})  # views: the probe reads every byte of them
         return p
 
     return run
@@ -298,7 +313,9 @@ def build_hf(path: str, data: dict[str, np.ndarray], shard_rows: int) -> None:
     rows = len(data[C.NAMES[0]])
     feats = _hf_features()
     parts = [
-        datasets.Dataset.from_dict({C.flat_name(k): _peer_view(k, v[s:s + shard_rows]) for k, v in data.items()}, features=feats)
+        datasets.Dataset.from_dict(
+            {C.flat_name(k): _peer_view(k, v[s : s + shard_rows]) for k, v in data.items()}, features=feats
+        )
         for s in range(0, rows, shard_rows)
     ]
     datasets.concatenate_datasets(parts).save_to_disk(path, max_shard_size=int(shard_rows * C.ROW_BYTES * 1.05))
@@ -327,14 +344,30 @@ def pass_hf(path: str, rows: int, shard_rows: int, native: bool) -> Callable[[],
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--rows", type=int, default=2000, help="rows to write and read (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard / batch (default 256)")
-    ap.add_argument("--chunk-rows", type=int, default=16, help="cachekit rows per chunk of hidden and frames (default 16)")
-    ap.add_argument("--repeats", type=int, default=2, help="timed rounds (one pass of every reader each) after a warm-up round; best is reported")
-    ap.add_argument("--variants", default="none,lz4,zstd", help="cachekit codec variants (none,lz4,zstd)")
+    ap.add_argument(
+        "--chunk-rows", type=int, default=16, help="cachekit rows per chunk of hidden and frames (default 16)"
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed rounds (one pass of every reader each) after a warm-up round; medians and the spread are reported",
+    )
+    ap.add_argument(
+        "--variants",
+        default="auto,none,lz4,zstd",
+        help="cachekit codec variants (auto,none,lz4,zstd; auto: the "
+        "build's default, resolved on these frames; a variant it equals is not run twice)",
+    )
     ap.add_argument("--only", default="", help="comma list of reader names to run (default: all)")
-    ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels (default 1.0)")
+    ap.add_argument(
+        "--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels (default 1.0)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", default="/tmp/cachekit-bench")
     ap.add_argument("--keep", action="store_true", help="keep the written stores")
@@ -359,15 +392,36 @@ def main(argv: list[str] | None = None) -> int:
     need = int(a.rows * C.ROW_BYTES * (len(variants) + 4.5) * 1.1)  # HF Arrow is ~1.5x the logical bytes
     free = shutil.disk_usage(work).free
     if free < need:
-        print(f"not enough disk under {work}: need ~{need / 1e9:.1f} GB, {free / 1e9:.1f} GB free (use --rows or --workdir)")
+        print(
+            f"not enough disk under {work}: need ~{need / 1e9:.1f} GB, {free / 1e9:.1f} GB free (use --rows or "
+            "--workdir)"
+        )
         return 2
 
     print(f"machine: {C.machine()}")
     print(f"at start: {C.pressure()}")
-    print(f"rows {a.rows} x {C.ROW_BYTES} B ({a.rows * C.ROW_BYTES / 1e9:.2f} GB), shard {a.shard_rows} rows, chunk {a.chunk_rows} rows, "
-          f"best of {a.repeats} rounds after 1 warm-up round, frame noise {a.frame_noise}", flush=True)
+    print(
+        f"rows {a.rows} x {C.ROW_BYTES} B ({a.rows * C.ROW_BYTES / 1e9:.2f} GB), shard {a.shard_rows} rows, "
+        f"chunk {a.chunk_rows} rows, "
+        f"{a.repeats} timed rounds after 1 warm-up round, frame noise {a.frame_noise}",
+        flush=True,
+    )
     data = C.make_rows(a.rows, a.seed, noise=a.frame_noise)
     ref = C.reference_digests(data)
+    labels = {v: C.codec_label(C.specs(*VARIANTS[v], a.chunk_rows, a.shard_rows, data)) for v in variants}
+    if "auto" in variants:  # the build's default: a variant that stores the same codecs is that variant
+        same = [v for v in variants if v != "auto" and labels[v] == labels["auto"]]
+        if same:
+            variants.remove(same[0])
+            readers = [
+                r
+                for r in readers
+                if r not in {f"ck-{same[0]}", f"ck-{same[0]}-noverify", f"zarr-{same[0]}", f"ts-{same[0]}"}
+            ]
+        print(
+            f"auto (the build's default) stores {labels['auto']}" + (f", as variant {same[0]} does" if same else ""),
+            flush=True,
+        )
 
     built: dict[str, float] = {}
 
@@ -415,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"unknown reader {name}")
     if "mds" in readers:
         ensure("mds")
-    del data  # only the reference digests are needed from here on
+    data.clear()  # only the reference digests are needed from here on
     if "mds" in readers:
         fns["mds"], close = pass_mds(os.path.join(work, "mds"), a.rows, a.shard_rows)
         closers.append(close)
@@ -440,6 +494,13 @@ def main(argv: list[str] | None = None) -> int:
                 cpus[name].append(cpu)
         label = "warm-up" if rnd == 0 else f"round {rnd}/{a.repeats}"
         print(f"  {label}: done ({load} at its start)", flush=True)
+        if rnd in (0, a.repeats):  # the page cache must hold every store: check, do not assume
+            res = {fmt: C.resident_fraction(os.path.join(work, fmt)) for fmt in built}
+            print(f"  page cache after {label}: " + ", ".join(f"{f} {r:.1%}" for f, r in res.items()), flush=True)
+            if min(res.values()) < 0.95:  # HF leaves ~2% of its Arrow files' pages unread (metadata, padding)
+                print(
+                    "  WARNING: a store is not fully in the page cache; these passes read from disk in part", flush=True
+                )
 
     results: dict[str, C.Result] = {}
     for name in fns:
@@ -449,8 +510,11 @@ def main(argv: list[str] | None = None) -> int:
         if kinds[name] == "mmap view" and name.endswith("-noverify"):
             notes.append("bytes not read by the reader")
         results[name] = C.Result(name, a.rows, walls[name], "; ".join(notes), cpus[name])
-        print(f"  {name:18s} {results[name].rows_per_s:8.0f} rows/s {results[name].gb_per_s:6.2f} GB/s  "
-              f"passes {', '.join(f'{t:.2f}s' for t in walls[name])}  (delivered {kb_row[name]:.0f} KB/row)", flush=True)
+        print(
+            f"  {name:18s} {results[name].median_rows_per_s:8.0f} rows/s (median) "
+            f"passes {', '.join(f'{t:.2f}s' for t in walls[name])}  (delivered {kb_row[name]:.0f} KB/row)",
+            flush=True,
+        )
     if a.profile in fns:
         prof = cProfile.Profile()
         prof.enable()
@@ -465,12 +529,39 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- report ----------------------------------------------------------------------------------
     print()
-    print(f"## Sequential read, {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, chunk {a.chunk_rows}, one process, warm page cache")
-    print(C.table(
-        [[r.name, f"{r.rows_per_s:,.0f}", f"{r.gb_per_s:.2f}", f"{r.best:.2f}", f"{sorted(r.times)[len(r.times) // 2]:.2f}", f"{r.best_cpu:.2f}", r.note]
-         for r in results.values()],
-        ["reader", "rows/s", "GB/s", "best pass s", "median pass s", "CPU s of best (all threads)", "hidden delivered as"],
-    ))
+    print(
+        f"## Sequential read, {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, "
+        f"chunk {a.chunk_rows}, one process, "
+        f"warm page cache (checked), the consumer reads every delivered byte; {a.repeats} rounds"
+    )
+    print(
+        C.table(
+            [
+                [
+                    r.name
+                    + (
+                        f" ({labels[r.name.split('-')[1]]})"
+                        if r.name.startswith("ck-") and not r.name.endswith("-noverify")
+                        else ""
+                    ),
+                    f"{r.median_rows_per_s:,.0f}",
+                    f"{r.spread_rows_per_s[0]:,.0f}–{r.spread_rows_per_s[1]:,.0f}",
+                    f"{r.median_rows_per_s * C.ROW_BYTES / 1e9:.2f}",
+                    f"{sorted(r.cpu or [0])[len(r.cpu or [0]) // 2]:.2f}",
+                    r.note,
+                ]
+                for r in results.values()
+            ],
+            [
+                "reader",
+                "rows/s (median)",
+                "rows/s (slowest–fastest)",
+                "GB/s (median)",
+                "CPU s/pass (median, all threads)",
+                "hidden delivered as",
+            ],
+        )
+    )
 
     sizes = []
     for v in variants:
@@ -495,39 +586,55 @@ def main(argv: list[str] | None = None) -> int:
         for noise in (0.0, 0.5, 1.0, 2.0):
             frames = C._render(np.random.default_rng(a.seed), a.chunk_rows, 224, 0, 1.0, noise)
             raw = frames.tobytes()
-            comp.append([f"{noise:g}", *(f"{len(raw) / len(c.encode(raw)):.2f}x" for c in (Blosc("lz4", 5, Blosc.NOSHUFFLE), Blosc("lz4", 5, Blosc.SHUFFLE), Zstd(3)))])
+            comp.append(
+                [
+                    f"{noise:g}",
+                    *(
+                        f"{len(raw) / len(c.encode(raw)):.2f}x"
+                        for c in (Blosc("lz4", 5, Blosc.NOSHUFFLE), Blosc("lz4", 5, Blosc.SHUFFLE), Zstd(3))
+                    ),
+                ]
+            )
         print()
-        print(f"## Frame compressibility vs sensor noise (one {a.chunk_rows}-row chunk of image_primary; this run used {a.frame_noise:g})")
+        print(
+            f"## Frame compressibility vs sensor noise (one {a.chunk_rows}-row chunk of image_primary; this run used "
+            f"{a.frame_noise:g})"
+        )
         print(C.table(comp, ["noise std", "blosc-lz4 5, no shuffle", "blosc-lz4 5, byte shuffle", "zstd 3"]))
 
     def rps(n: str) -> float | None:
-        return results[n].rows_per_s if n in results else None
+        return results[n].median_rows_per_s if n in results else None
 
     peers = {n: rps(n) for n in ("mds", "wds", "hf") if rps(n)}
+
+    def ratio(num: str, den: str, target: float | None, tgt: str) -> list[str]:
+        """Per-round ratio (both passes of one round, side by side): median and range over rounds."""
+        per = sorted(walls[den][i] / walls[num][i] for i in range(a.repeats))
+        med = (per[(len(per) - 1) // 2] + per[len(per) // 2]) / 2
+        status = "" if target is None else "met" if med >= target else f"missed ({med / target:.0%} of target)"
+        return [f"{med:.2f}", f"{per[0]:.2f}–{per[-1]:.2f}", tgt, status]
+
     lines = []
     for v in variants:
-        ck = rps(f"ck-{v}")
-        tag = f"ck-{v}" + (" (build default)" if v == "lz4" else "")
-        if ck is None:
+        n = f"ck-{v}"
+        if n not in results:
             continue
+        tag = n + (" (build default)" if v == "auto" else "")
         if peers:
             best_name = max(peers, key=peers.get)
-            r = ck / peers[best_name]
-            lines.append([f"{tag} / best of MDS, WDS, HF ({best_name})", f"{r:.2f}x", ">= 3x", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
-        if rps("hf-native"):
-            r = ck / rps("hf-native")
-            lines.append([f"{tag} / hf-native (HF with native dtypes)", f"{r:.2f}x", "(>= 3x)", "met" if r >= 3 else f"missed ({r / 3:.0%} of target)"])
-        if rps("memmap"):
-            r = ck / rps("memmap")
-            lines.append([f"{tag} / memmap", f"{r:.2f}", ">= 0.40", "met" if r >= 0.4 else f"missed ({r / 0.4:.0%} of target)"])
-        if rps(f"ck-{v}-noverify"):
-            lines.append([f"ck-{v} / ck-{v}-noverify (cost of verification)", f"{ck / rps(f'ck-{v}-noverify'):.2f}", "", ""])
-        if rps(f"ts-{v}"):
-            lines.append([f"ck-{v} / ts-{v}", f"{ck / rps(f'ts-{v}'):.2f}", "", ""])
+            lines.append([f"{tag} / best of MDS, WDS, HF ({best_name})", *ratio(n, best_name, 3.0, ">= 3x")])
+        if "hf-native" in results:
+            lines.append([f"{tag} / hf-native (HF with native dtypes)", *ratio(n, "hf-native", 3.0, "(>= 3x)")])
+        if "memmap" in results:
+            lines.append([f"{tag} / memmap (both read every byte)", *ratio(n, "memmap", 0.4, ">= 0.40")])
+        if f"{n}-noverify" in results:
+            lines.append([f"{n} / {n}-noverify (cost of verification)", *ratio(n, f"{n}-noverify", None, "")])
+        if f"ts-{v}" in results:
+            lines.append([f"{n} / ts-{v}", *ratio(n, f"ts-{v}", None, "")])
     if lines:
         print()
-        print("## Ratios (rows/s over rows/s)")
-        print(C.table(lines, ["ratio", "value", "target", "status"]))
+        print(f"## Ratios (rows/s over rows/s, per round: median and range over {a.repeats} rounds)")
+        print(C.table(lines, ["ratio", "median", "range", "target", "status"]))
 
     print(f"\nat the end: {C.pressure()}")
     if not a.keep:

@@ -50,7 +50,10 @@ def _prepare(work: Path, preset: str, episodes: int) -> tuple[str, str, str]:
     student = work / "student"
     shutil.copytree(teacher, student)
     cache = str(work / "cache.zarr")
-    build(BuildOptions(dataset=str(data), teacher=str(teacher), out=cache, num_workers=0, shard_rows=64, progress=False), log=lambda s: None)
+    build(
+        BuildOptions(dataset=str(data), teacher=str(teacher), out=cache, num_workers=0, shard_rows=64, progress=False),
+        log=lambda s: None,
+    )
     return str(teacher), str(student), cache
 
 
@@ -128,8 +131,13 @@ def main() -> int:
             return {"median": statistics.median(xs), "min": min(xs), "max": max(xs)}
 
         summary = {
-            "student": student_dir, "cache": cache, "batch_size": a.batch_size, "num_workers": a.num_workers, "steps": a.steps,
-            "rounds": a.rounds, "torch_threads": torch.get_num_threads(),
+            "student": student_dir,
+            "cache": cache,
+            "batch_size": a.batch_size,
+            "num_workers": a.num_workers,
+            "steps": a.steps,
+            "rounds": a.rounds,
+            "torch_threads": torch.get_num_threads(),
             "rows_per_s": {k: spread([r[k] for r in rounds]) for k in loops},
             "cache_vs_memory": spread([r["cache"] / r["memory"] for r in rounds]),
             "cache_vs_teacher_in_loop": spread([r["cache"] / r["teacher"] for r in rounds]),

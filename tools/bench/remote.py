@@ -57,7 +57,7 @@ from pathlib import Path
 import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROW_BYTES, machine, make_rows, pressure, specs, table, write_cachekit  # noqa: E402
+from _common import ROW_BYTES, machine, make_rows, pressure, specs, table, write_cachekit
 
 REPO = Path(__file__).resolve().parents[2]
 TARGET = 1.0  # GB/s of verified rows, the client target
@@ -170,7 +170,9 @@ def clients(url: str, path: str, a: argparse.Namespace) -> dict[str, Callable[[]
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--rows", type=int, default=512, help="rows of the cache (default 512, ~0.4 GB)")
     ap.add_argument("--shard-rows", type=int, default=64, help="rows per shard (default 64: ~29 MB hidden objects)")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes per client after one warm-up pass")

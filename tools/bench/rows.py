@@ -8,6 +8,7 @@ What it measures
 
       shard            ``read_shard(s)`` for every shard (the reference)
       rows-aligned     ``read_rows`` over the shards' own ranges (shard-sized, aligned)
+      rows-aligned views  the same with ``views=True`` (views of the decoded shard, as read_shard's)
       rows-offset      ``read_rows`` over shard-sized ranges shifted by half a shard (each spans two
                        shards and cuts chunks), plus the two half ranges at the ends
       indices-shuffled ``read_indices`` over a random permutation in batches of ``--batch`` rows
@@ -45,7 +46,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-import _common as C  # noqa: E402
+import _common as C
 
 VARIANTS = {"none": ("none", "none"), "lz4": ("none", "lz4")}
 
@@ -117,7 +118,13 @@ def make_passes(path: str, rows: int, S: int, batch: int, seed: int) -> dict[str
             return sum(consume(read(i)) for i in batches) & (2**64 - 1)
         return run
 
-    passes = {"shard": shard}
+    def views(spans: list[tuple[int, int]]) -> Callable[[], int]:
+        def run() -> int:
+            r = CacheReader(path)
+            return sum(consume(r.read_rows(a, b, views=True)) for a, b in spans) & (2**64 - 1)
+        return run
+
+    passes = {"shard": shard, "rows-aligned views": views(aligned)}
     for old in (False, True):
         tag = "old" if old else "new"
         passes[f"rows-aligned {tag}"] = ranges(aligned, old)
@@ -144,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", type=int, default=768, help="rows to write and read (default 768, ~0.6 GB a variant)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256)")
     ap.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of hidden and frames (default 16)")
-    ap.add_argument("--batch", type=int, default=256, help="rows per read_indices batch in the shuffled pass (default 256)")
+    ap.add_argument(
+        "--batch", type=int, default=256, help="rows per read_indices batch in the shuffled pass (default 256)"
+    )
     ap.add_argument("--rounds", type=int, default=5, help="timed rounds after one warm-up round (default 5)")
     ap.add_argument("--variants", default="none,lz4", help="codec variants, comma list of none,lz4")
     ap.add_argument("--seed", type=int, default=0)
@@ -192,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         v = name.split()[0]
         rps = [a.rows / t for t in times[name]]
-        ratio = [ref / t for ref, t in zip(times[f"{v} shard"], times[name])]
+        ratio = [ref / t for ref, t in zip(times[f"{v} shard"], times[name], strict=True)]
         lines.append([name, f"{statistics.median(rps):,.0f}", f"{min(rps):,.0f}-{max(rps):,.0f}",
                       f"{statistics.median(rps) * C.ROW_BYTES / 1e9:.2f}", f"{statistics.median(ratio):.2f}x",
                       f"{min(ratio):.2f}-{max(ratio):.2f}"])

@@ -84,7 +84,11 @@ def ensure_nginx() -> str | None:
         return found
     print("nginx not found: apt-get install -y nginx (Debian's package)", flush=True)
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "install", "-y", "-q", "nginx"], ["apt-get", "update", "-q"], ["apt-get", "install", "-y", "-q", "nginx"]):
+    for cmd in (
+        ["apt-get", "install", "-y", "-q", "nginx"],
+        ["apt-get", "update", "-q"],
+        ["apt-get", "install", "-y", "-q", "nginx"],
+    ):
         ok = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL).returncode == 0
         if ok and cmd[1] == "install":
             break
@@ -143,7 +147,10 @@ def make_cache(root: Path, rows: int, shard_rows: int) -> list[str]:
         w.finish()
     stamp.write_text(json.dumps(want))
     size = sum((path / k).stat().st_size for k in keys)
-    print(f"wrote {path}: {rows} rows, {len(keys)} shards, {size / 1e9:.2f} GB in {time.perf_counter() - t0:.0f} s", flush=True)
+    print(
+        f"wrote {path}: {rows} rows, {len(keys)} shards, {size / 1e9:.2f} GB in {time.perf_counter() - t0:.0f} s",
+        flush=True,
+    )
     return keys
 
 
@@ -201,8 +208,13 @@ http {{
 def start_cachekit(root: Path, workers: int) -> Server:
     """``cachekit serve`` as a user runs it."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", str(workers)],
-                            start_new_session=True, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cachekit", "serve", str(root), "--port", str(port), "--workers", str(workers)],
+        start_new_session=True,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     base = f"http://127.0.0.1:{port}/v1/caches/{CACHE}/objects/"
     wait_http(f"http://127.0.0.1:{port}/healthz", 120)
     wait_http(base + "zarr.json", 30)
@@ -261,7 +273,9 @@ def curl_requests(base: str, keys: list[str], count: int, parallel: int, work: P
 def check_bytes(server: Server, root: Path, key: str) -> None:
     """One object through curl must have the file's digest (and cachekit's header must agree)."""
     with tempfile.NamedTemporaryFile() as f:
-        out = subprocess.run([CURL, "-s", "--fail", "-D", "-", "-o", f.name, server.base + key], capture_output=True, check=True)
+        out = subprocess.run(
+            [CURL, "-s", "--fail", "-D", "-", "-o", f.name, server.base + key], capture_output=True, check=True
+        )
         got = xxhash.xxh3_128_hexdigest(Path(f.name).read_bytes())
     want = xxhash.xxh3_128_hexdigest((root / CACHE / key).read_bytes())
     if got != want:
@@ -284,14 +298,22 @@ def client_pass(reader: Any, streams: int) -> tuple[int, int, float, float]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--rows", type=int, default=2048, help="rows of the cache (default 2048: ~0.94 GB)")
     p.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256: ~117 MB objects)")
     p.add_argument("--repeats", type=int, default=5, help="timed passes per configuration (default 5)")
     p.add_argument("--streams", default="1,4", help="concurrent streams to test (default 1,4; 0: no shard transfers)")
-    p.add_argument("--clients", default="curl,cachekit", help="shard clients: curl, cachekit (the remote reader; default both)")
-    p.add_argument("--requests", type=int, default=3000, help="4 KiB range requests per small-request pass (default 3000; 0: none)")
-    p.add_argument("--parallel", type=int, default=8, help="concurrent connections of the small-request pass (default 8)")
+    p.add_argument(
+        "--clients", default="curl,cachekit", help="shard clients: curl, cachekit (the remote reader; default both)"
+    )
+    p.add_argument(
+        "--requests", type=int, default=3000, help="4 KiB range requests per small-request pass (default 3000; 0: none)"
+    )
+    p.add_argument(
+        "--parallel", type=int, default=8, help="concurrent connections of the small-request pass (default 8)"
+    )
     p.add_argument("--only", help="comma-separated servers: nginx-1, nginx-auto, cachekit-1, cachekit-2, cachekit-4 "
                    "(cachekit-N: --workers N)")
     p.add_argument("--workdir", default="/tmp/cachekit-bench-serve")
@@ -310,7 +332,9 @@ def main() -> None:
         sys.exit(f"unknown client(s) {bad}: choose from curl, cachekit")
     names = a.only.split(",") if a.only else ["nginx-1", "nginx-auto", "cachekit-1", "cachekit-2", "cachekit-4"]
     if any(n.startswith("nginx") for n in names) and ensure_nginx() is None:
-        sys.exit("nginx not found and not installable here: apt-get install -y nginx (or pass --only cachekit-1,cachekit-4)")
+        sys.exit(
+            "nginx not found and not installable here: apt-get install -y nginx (or pass --only cachekit-1,cachekit-4)"
+        )
     print(f"{len(keys)} shard objects, {nbytes / 1e9:.2f} GB per stream per pass; {os.cpu_count()} cores; "
           f"{a.repeats} timed passes each", flush=True)
 
@@ -363,7 +387,9 @@ def main() -> None:
             for s in order if a.requests else []:
                 ok, secs = curl_requests(s.base, keys, a.requests, a.parallel, work)
                 if ok != a.requests:
-                    raise RuntimeError(f"{s.name}: {a.requests - ok} of {a.requests} small requests were not answered 206")
+                    raise RuntimeError(
+                        f"{s.name}: {a.requests - ok} of {a.requests} small requests were not answered 206"
+                    )
                 rates.setdefault(s.name, []).append(ok / secs)
     finally:
         for reader in readers.values():
@@ -380,12 +406,17 @@ def main() -> None:
     print(f"load average during the run: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores")
     print("GB/s: bytes received (curl) or verified row bytes delivered (cachekit) per second")
     if streams:
-        print("| server | client | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs nginx-auto "
-              "| server CPU s/GB | client CPU s/GB |")
+        print(
+            "| server | client | streams | median GB/s | best GB/s | median vs nginx-1 | best vs nginx-1 | best vs "
+            "nginx-auto "
+            "| server CPU s/GB | client CPU s/GB |"
+        )
         print("|---|---|---|---|---|---|---|---|---|---|")
     for c in client_names:
         for k in streams:
-            med_ref = {n: statistics.median(results[(n, c, k)]) for n in ("nginx-1", "nginx-auto") if (n, c, k) in results}
+            med_ref = {
+                n: statistics.median(results[(n, c, k)]) for n in ("nginx-1", "nginx-auto") if (n, c, k) in results
+            }
             best_ref = {n: max(results[(n, c, k)]) for n in ("nginx-1", "nginx-auto") if (n, c, k) in results}
             for s in servers:
                 key = (s.name, c, k)

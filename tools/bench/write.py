@@ -10,9 +10,10 @@ What it measures
       writer           the public path: ``CacheWriter.create`` + ``submit_shard`` for every shard
                        + ``finish`` (the writer's own 2 threads), rows/s end to end
       writer-sync      the same with ``write_shard`` (everything on the calling thread)
-      validate         ``CacheWriter._check`` alone over every shard (shape/dtype checks and the
-                       non-finite scan of float arrays, which widens bf16 to float32): it runs on the
-                       caller's thread inside ``submit_shard``, before any work is handed off
+      validate         the writer's validation alone over every shard: ``CacheWriter._check`` (names,
+                       shapes, dtypes; on the caller's thread inside ``submit_shard``) and
+                       ``_check_finite`` (the NaN/inf scan of float arrays by their exponent bits,
+                       bf16 included, in 1 Mi-element blocks; on the writer's thread)
       reference: bitwise finite scan  not cachekit code: the same non-finite check done on bf16's
                        exponent bits (and np.isfinite for float32) in 1 Mi-element blocks
       fingerprint      ``cachekit.fingerprint.row_digests`` over every array of every shard alone
@@ -55,7 +56,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-import _common as C  # noqa: E402
+import _common as C
 
 VARIANTS = {"none": ("none", "none"), "lz4": ("none", "lz4"), "zstd": ("zstd", "none")}
 
@@ -65,13 +66,19 @@ def shards(rows: int, shard_rows: int) -> list[tuple[int, int, int]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--rows", type=int, default=2000, help="rows to write (default 2000, ~1.5 GB)")
     ap.add_argument("--shard-rows", type=int, default=256, help="rows per shard (default 256)")
     ap.add_argument("--chunk-rows", type=int, default=16, help="rows per chunk of hidden and frames (default 16)")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per path; best is reported")
     ap.add_argument("--threads", type=int, default=2, help="CacheWriter threads (default 2, the writer's default)")
-    ap.add_argument("--variants", default="lz4,none", help="codec variants (none,lz4,zstd; default lz4,none: what cachekit build writes, then all uncompressed)")
+    ap.add_argument(
+        "--variants",
+        default="lz4,none",
+        help="codec variants (none,lz4,zstd; default lz4,none: what cachekit build writes, then all uncompressed)",
+    )
     ap.add_argument("--frame-noise", type=float, default=1.0, help="std of the frames' sensor noise in grey levels")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", default="/tmp/cachekit-bench")
@@ -126,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"variant {v}:", flush=True)
 
         def writer(path: str, sync: bool = False) -> None:
-            with CacheWriter.create(path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=a.threads) as w:
+            with CacheWriter.create(
+                path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=a.threads
+            ) as w:
                 for i, s, e in plan:
                     part = {k: x[s:e] for k, x in data.items()}
                     if sync:
@@ -136,10 +145,12 @@ def main(argv: list[str] | None = None) -> int:
                 w.finish()
 
         def validate(path: str) -> None:
-            w0 = CacheWriter.create(path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=1)
+            w0 = CacheWriter.create(
+                path, arrays=spec_list, rows=a.rows, shard_rows=a.shard_rows, provenance=prov, threads=1
+            )
             t = time.perf_counter()
             for i, s, e in plan:
-                w0._check(i, {k: x[s:e] for k, x in data.items()})
+                w0._check_finite(i, w0._check(i, {k: x[s:e] for k, x in data.items()}))
             w0.close()
             return time.perf_counter() - t  # only the checks are timed
 
@@ -174,12 +185,14 @@ def main(argv: list[str] | None = None) -> int:
             for i, s, e in plan:
                 for k in C.NAMES:
                     x = data[k][s:e]
-                    np.save(os.path.join(path, f"{C.flat_name(k)}.{i}.npy"), x.view(np.uint16) if x.dtype == C.BF16 else x)
+                    np.save(
+                        os.path.join(path, f"{C.flat_name(k)}.{i}.npy"), x.view(np.uint16) if x.dtype == C.BF16 else x
+                    )
 
         paths: dict[str, tuple[str, Callable[[str], float | None]]] = {
             "writer": (f"writer ({a.threads} threads)", writer),
             "writer-sync": ("writer-sync (1 thread)", lambda p: writer(p, sync=True)),
-            "validate": ("validate (_check)", validate),
+            "validate": ("validate (_check + _check_finite)", validate),
             "finite-ref": ("  reference: bitwise finite scan", finite_ref),
             "fingerprint": ("fingerprint (row_digests)", fingerprint),
             "zarr": ("zarr-encode+io", zarr_io),
@@ -202,7 +215,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  round {rnd + 1}/{a.repeats} done ({load} at its start)", flush=True)
         res = {k: C.Result(label, a.rows, walls[k], cpu=cpus[k]) for k, (label, _) in paths.items()}
         for r in res.values():
-            print(f"  {r.name:32s} {r.rows_per_s:8.0f} rows/s {r.gb_per_s:6.2f} GB/s  runs {', '.join(f'{t:.2f}s' for t in r.times)}", flush=True)
+            print(
+                f"  {r.name:32s} {r.rows_per_s:8.0f} rows/s {r.gb_per_s:6.2f} GB/s  runs "
+                f"{', '.join(f'{t:.2f}s' for t in r.times)}",
+                flush=True,
+            )
         all_results[v] = res
 
         if a.profile:
@@ -219,7 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     # -- report ----------------------------------------------------------------------------------
     for v, res in all_results.items():
         print()
-        print(f"## Write, variant {v}: {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, chunk {a.chunk_rows}")
+        print(
+            f"## Write, variant {v}: {a.rows} rows of {C.ROW_BYTES / 1e3:.0f} KB, shard {a.shard_rows}, chunk "
+            f"{a.chunk_rows}"
+        )
         e2e = res["writer"].best
         rows = []
         for key, r in res.items():
@@ -230,12 +250,29 @@ def main(argv: list[str] | None = None) -> int:
         comp = res["validate"].best + res["fingerprint"].best + res["zarr"].best
         w = res["writer"]
         print()
-        print(C.table([
-            ["writer rows/s vs target 600", f"{w.rows_per_s:,.0f}", "met" if w.rows_per_s >= 600 else f"missed ({w.rows_per_s / 600:.0%} of target)"],
-            ["validate + fingerprint + zarr, one thread (s)", f"{comp:.2f}", f"writer-sync {res['writer-sync'].best:.2f} s, writer {e2e:.2f} s"],
-            ["fingerprint / zarr-encode+io time", f"{res['fingerprint'].best / res['zarr'].best:.2f}", "fingerprinting is the bottleneck if > 1"],
-            ["writer / np.save rows/s", f"{w.rows_per_s / res['npsave'].rows_per_s:.2f}", ""],
-        ], ["measure", "value", "note"]))
+        print(
+            C.table(
+                [
+                    [
+                        "writer rows/s vs target 600",
+                        f"{w.rows_per_s:,.0f}",
+                        "met" if w.rows_per_s >= 600 else f"missed ({w.rows_per_s / 600:.0%} of target)",
+                    ],
+                    [
+                        "validate + fingerprint + zarr, one thread (s)",
+                        f"{comp:.2f}",
+                        f"writer-sync {res['writer-sync'].best:.2f} s, writer {e2e:.2f} s",
+                    ],
+                    [
+                        "fingerprint / zarr-encode+io time",
+                        f"{res['fingerprint'].best / res['zarr'].best:.2f}",
+                        "fingerprinting is the bottleneck if > 1",
+                    ],
+                    ["writer / np.save rows/s", f"{w.rows_per_s / res['npsave'].rows_per_s:.2f}", ""],
+                ],
+                ["measure", "value", "note"],
+            )
+        )
     print(f"\nat the end: {C.pressure()}")
     C.drop_path(work)
     return 0
