@@ -41,7 +41,7 @@ from .source import PreparedRows, Source, collate_rows, open_source
 from .store import ObjectStore, format_bytes, free_bytes, is_url, open_store, storage_error
 from .teachers import load_teacher
 from .teachers.base import Teacher
-from .workers import WorkerInit
+from .workers import WorkerInit, decode_context
 from .writer import CacheWriter, remove_leftovers, row_bytes
 
 __all__ = ["AUTO_SAMPLE_ROWS", "BuildOptions", "INDEX_ARRAYS", "build", "choose_codecs", "resolve_arrays"]
@@ -180,7 +180,7 @@ def choose_codecs(
     auto = [a for a in arrays if a.codec.name == "auto"]
     if not auto:
         return arrays, {}
-    n = min(source.rows, shard_rows, max(AUTO_SAMPLE_ROWS, *(a.chunk_rows for a in auto)))
+    n = _sample_rows(arrays, source.rows, shard_rows)
     prepared = PreparedRows(source, teacher)
     batch = collate_rows([prepared[i] for i in range(n)])
     if any(a.name not in batch for a in auto):  # an output of the teacher: run it on the sample
@@ -193,6 +193,12 @@ def choose_codecs(
     if sample is not None:
         sample.update(batch)
     return [a.model_copy(update={"codec": choices[a.name].chosen}) if a.name in choices else a for a in arrays], choices
+
+
+def _sample_rows(arrays: Sequence[ArraySpec], rows: int, shard_rows: int) -> int:
+    """How many leading rows :func:`choose_codecs` prepares (0: no ``auto`` codec)."""
+    auto = [a for a in arrays if a.codec.name == "auto"]
+    return min(rows, shard_rows, max(AUTO_SAMPLE_ROWS, *(a.chunk_rows for a in auto))) if auto else 0
 
 
 def _software() -> dict[str, str]:
@@ -288,6 +294,8 @@ def _tidy(opts: BuildOptions) -> None:
 
 def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.ExitStack) -> Manifest | None:
     rank, world, barrier = _dist()
+    if opts.num_workers:
+        decode_context()  # the fork server imports what the workers need while the teacher loads
     teacher = load_teacher(opts.teacher, **opts.teacher_options)
     source = open_source(
         opts.dataset,
@@ -326,6 +334,16 @@ def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.Exi
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
     sample: dict[str, np.ndarray] = {}  # rows auto measured on (rank 0, fresh builds): fed to the teacher as decoded
+    early = None
+    if world == 1 and not opts.resume and not is_url(opts.out) and not _has_entries(opts.out):
+        # A fresh build: every shard is pending, so the decode workers start now and spend their
+        # start-up (spawn, imports, opening the dataset: seconds) while this process chooses codecs
+        # and creates the store.
+        shards = list(range(-(-source.rows // opts.shard_rows)))
+        ready = _ready(_batches(shards, opts.shard_rows, source.rows, opts.batch_size),
+                       _sample_rows(arrays, source.rows, opts.shard_rows))
+        early = (shards, ready, _start_loader(source, teacher, shards, ready, opts))
+        scope.callback(_stop, early[2])  # on every exit, errors before the loop included
     done = _create_or_check(opts, arrays, source, teacher, provenance, log, sample) if rank == 0 else None
     if world > 1:
         import torch.distributed as dist
@@ -339,7 +357,7 @@ def _build(opts: BuildOptions, log: Callable[[str], None], scope: contextlib.Exi
     writer = CacheWriter.open(opts.out, storage_options=opts.storage_options)
     pending = [s for s in writer.pending_shards() if s % world == rank]
     try:
-        _run(writer, source, teacher, pending, opts, rank, sample)
+        _run(writer, source, teacher, pending, opts, rank, sample, early)
     finally:
         writer.close()
     barrier()
@@ -465,6 +483,45 @@ def _one_line(e: DatasetError) -> str:
     return last[len(prefix) :] if last.startswith(prefix) else last
 
 
+def _has_entries(path: str) -> bool:
+    """True when ``path`` exists and is not an empty directory."""
+    return os.path.exists(path) and (not os.path.isdir(path) or bool(os.listdir(path)))
+
+
+def _ready(plan: list[tuple[int, list[int]]], n: int) -> int:
+    """How many leading batches of ``plan`` lie inside rows ``0..n-1`` (those choose_codecs prepared), contiguously."""
+    ready = 0
+    while (
+        ready < len(plan)
+        and plan[ready][1][-1] < n
+        and plan[ready][1][0] == (plan[ready - 1][1][-1] + 1 if ready else 0)
+    ):
+        ready += 1
+    return ready
+
+
+def _start_loader(source: Source, teacher: Teacher, shards: list[int], ready: int, opts: BuildOptions) -> Any:
+    """The decode workers' iterator over the batches of ``shards`` after the first ``ready`` (None: no batch left)."""
+    plan = _batches(shards, opts.shard_rows, source.rows, opts.batch_size)
+    if ready >= len(plan):
+        return None  # no workers for a build the sample covers
+    loader = torch.utils.data.DataLoader(
+        PreparedRows(source, teacher),
+        batch_sampler=[idx for _, idx in plan[ready:]],
+        num_workers=opts.num_workers,
+        collate_fn=collate_rows,
+        prefetch_factor=4 if opts.num_workers else None,
+        multiprocessing_context=decode_context() if opts.num_workers else None,
+        worker_init_fn=WorkerInit() if opts.num_workers else None,  # workers die with the build, even by SIGKILL
+    )
+    return iter(loader)
+
+
+def _stop(stream: Any) -> None:
+    if stream is not None:
+        shutdown_workers(stream)
+
+
 def _run(
     writer: CacheWriter,
     source: Source,
@@ -473,6 +530,7 @@ def _run(
     opts: BuildOptions,
     rank: int,
     sample: dict[str, np.ndarray] | None = None,
+    early: tuple[list[int], int, Any] | None = None,
 ) -> None:
     if not shards:
         return
@@ -480,23 +538,13 @@ def _run(
     # The leading batches that lie inside ``sample`` (rows 0..n-1, prepared already to choose codecs)
     # are cut from it: the same arrays collate_rows would build, without decoding the rows twice.
     n = len(next(iter(sample.values()))) if sample else 0
-    ready = 0
-    while (
-        ready < len(plan)
-        and plan[ready][1][-1] < n
-        and plan[ready][1][0] == (plan[ready - 1][1][-1] + 1 if ready else 0)
-    ):
-        ready += 1
+    ready = _ready(plan, n)
     cut = [{k: v[idx[0] : idx[-1] + 1] for k, v in (sample or {}).items()} for _, idx in plan[:ready]]
-    loader = torch.utils.data.DataLoader(
-        PreparedRows(source, teacher),
-        batch_sampler=[idx for _, idx in plan[ready:]],
-        num_workers=opts.num_workers,
-        collate_fn=collate_rows,
-        prefetch_factor=4 if opts.num_workers else None,
-        multiprocessing_context="spawn" if opts.num_workers else None,
-        worker_init_fn=WorkerInit() if opts.num_workers else None,  # workers die with the build, even by SIGKILL
-    )
+    if early is not None and early[:2] == (shards, ready):  # started before the store was created, for these batches
+        stream = early[2]
+    else:
+        _stop(early[2] if early else None)
+        stream = _start_loader(source, teacher, shards, ready, opts)
     total = sum(len(idx) for _, idx in plan)
     bar = tqdm(total=total, unit="row", disable=not opts.progress or rank != 0, desc="build", smoothing=0.1)
     parts: dict[str, list[np.ndarray]] = {}
@@ -510,7 +558,6 @@ def _run(
         writer.submit_shard(shard, {k: data[k] for k in teacher_names}, source_digest=src)
         parts.clear()
 
-    stream = iter(loader) if ready < len(plan) else None  # no workers for a build the sample covers
     batches = itertools.chain(cut, stream or ())
     try:
         _feed(writer, plan, batches, teacher, parts, bar, flush)
@@ -518,8 +565,7 @@ def _run(
         raise DatasetError(f"{_one_line(e)} (the shards committed so far stay in {writer.location}: "
                            "rerun with --resume once the dataset is fixed)") from None
     finally:  # stop the workers now, on errors too
-        if stream is not None:
-            shutdown_workers(stream)
+        _stop(stream)
     bar.close()
     if opts.progress and rank == 0:
         dt = time.perf_counter() - t0

@@ -2,6 +2,8 @@
 
     cache = CacheReader("cache.zarr")                       # or "s3://bucket/cache.zarr", "file:///..."
     shard = cache.read_shard(0, ["teacher/hidden"])         # dict name -> numpy array
+    for shard in cache.iter_shards():                       # every shard, the next one verified meanwhile
+        ...
     batch = cache.read_indices([5, 17, 3])                  # rows in the order asked
     tensors = cache.read_indices([5, 17], torch=True)       # bf16 arrives as torch.bfloat16
 
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
@@ -43,6 +45,7 @@ VERIFY_THREADS = min(4, os.cpu_count() or 1)
 #: A shard read of fewer bytes is verified in the calling thread (threads cost more than they save).
 _PARALLEL_VERIFY_BYTES = 8 << 20
 _verify_pool: tuple[int, ThreadPoolExecutor] | None = None
+_ahead_pool: tuple[int, ThreadPoolExecutor] | None = None
 
 
 def _pool() -> ThreadPoolExecutor:
@@ -51,6 +54,14 @@ def _pool() -> ThreadPoolExecutor:
     if _verify_pool is None or _verify_pool[0] != os.getpid():
         _verify_pool = (os.getpid(), ThreadPoolExecutor(VERIFY_THREADS, thread_name_prefix="cachekit-verify"))
     return _verify_pool[1]
+
+
+def _read_ahead() -> ThreadPoolExecutor:
+    """The thread of :meth:`CacheReader.iter_shards` (one per process; its reads use the verify pool)."""
+    global _ahead_pool
+    if _ahead_pool is None or _ahead_pool[0] != os.getpid():
+        _ahead_pool = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="cachekit-read-ahead"))
+    return _ahead_pool[1]
 
 
 def row_indices(
@@ -439,6 +450,29 @@ class CacheReader:
         out: dict[str, Any] = {n: self._read_array_chunks(n, shard, None)[first:first + stop - start] for n in names}
         self._verify_shard(shard, local, out)
         return _maybe_torch(out, torch)
+
+    def iter_shards(
+        self, names: Iterable[str] | None = None, *, shards: Iterable[int] | None = None, torch: bool = False
+    ) -> Iterator[dict[str, Any]]:
+        """:meth:`read_shard` of each of ``shards`` (default: all) in order, the next one read and
+        verified on a thread while the caller holds this one: a sequential pass whose verification
+        overlaps the caller's work (remote stores: downloads of the next shard start instead, see
+        :meth:`prefetch`). An error reading a shard is raised when the caller asks for it; the
+        shards before it were delivered intact."""
+        names = self._names(names)
+        order = list(range(self.num_shards) if shards is None else shards)
+        for s in order:
+            self.shard_range(s)  # IndexError before anything is read
+        if self._fetcher is not None:
+            for i, s in enumerate(order):
+                self.prefetch(order[i + 1:i + 2], names)
+                yield self.read_shard(s, names, torch=torch)
+            return
+        pool = _read_ahead()
+        ahead = [pool.submit(self.read_shard, s, names, torch=torch) for s in order[:1]]
+        for i in range(len(order)):
+            ahead += [pool.submit(self.read_shard, s, names, torch=torch) for s in order[i + 1:i + 2]]
+            yield ahead.pop(0).result()
 
     def read_indices(
         self, indices: Sequence[int] | np.ndarray, names: Iterable[str] | None = None, *, torch: bool = False

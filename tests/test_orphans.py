@@ -27,8 +27,9 @@ GONE_WITHIN_S = 5.0
 
 
 def children(pid: int) -> dict[int, str]:
-    """Live (non-zombie) direct children of ``pid``: pid -> command line."""
-    out = {}
+    """Live (non-zombie) descendants of ``pid`` (children, and theirs: a build's decode workers are
+    forked by multiprocessing's fork server, its child): pid -> command line."""
+    procs: dict[int, tuple[int, str]] = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
@@ -38,9 +39,16 @@ def children(pid: int) -> dict[int, str]:
         except OSError:
             continue
         state, ppid = stat.rsplit(")", 1)[1].split()[:2]
-        if int(ppid) == pid and state != "Z":
-            out[int(entry)] = cmd
-    return out
+        if state != "Z":
+            procs[int(entry)] = (int(ppid), cmd)
+    out: dict[int, str] = {}
+    parents = {pid}
+    while True:
+        new = {p: c for p, (pp, c) in procs.items() if pp in parents and p not in out}
+        if not new:
+            return out
+        out.update(new)
+        parents |= set(new)
 
 
 def alive(pid: int) -> bool:
@@ -82,8 +90,8 @@ def test_sigkilled_build_leaves_no_workers(toy_root: Path, tmp_path: Path) -> No
                             env={**os.environ, "HF_HUB_OFFLINE": "1"})
     journal = tmp_path / "c.zarr" / "_journal"
     # a committed shard of 8 one-row batches: both workers have delivered rows (round robin)
-    # 2 workers + resource tracker
-    kill_and_check(proc, lambda: journal.is_dir() and any(journal.glob("*.json")), want=3)
+    # 2 workers + the fork server that forked them + resource tracker
+    kill_and_check(proc, lambda: journal.is_dir() and any(journal.glob("*.json")), want=4)
 
 
 LOADER = """

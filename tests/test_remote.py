@@ -183,6 +183,19 @@ def test_prefetch_downloads_each_object_once_in_parallel(root, base):
     CacheReader(str(root[0] / "a.zarr")).prefetch([0])  # a local store ignores the hint
 
 
+def test_iter_shards_over_http_prefetches_the_next_shard(root, base):
+    """Over HTTP the sequential pass asks for the next shard's download while the caller holds this one."""
+    data = root[1]["a.zarr"]
+    reader = CacheReader(store_url(base), storage_options={"parallel": 3})
+    got = list(reader.iter_shards(["targets/actions"], shards=[2, 3, 4]))
+    for g, s in zip(got, [2, 3, 4], strict=True):
+        check_rows(g, data, np.arange(*reader.shard_range(s)))
+    downloads = reader._store.stats.downloads
+    assert {k for k in downloads if "/c/" in k} == {f"targets/actions/c/{s}/0/0" for s in (2, 3, 4)} | {
+        f"checksums/rows/c/{s}/0" for s in (2, 3, 4)}
+    assert set(downloads.values()) == {1}
+
+
 @pytest.mark.parametrize("world,rank,workers", [(1, 0, 0), (1, 0, 2), (2, 1, 2)])
 def test_loader_over_http_is_bitwise_the_local_loader(root, base, world, rank, workers):
     path, data = root[0] / "a.zarr", root[1]["a.zarr"]

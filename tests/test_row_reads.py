@@ -161,3 +161,43 @@ def test_views_and_threaded_verification_match_the_one_thread_copy(tmp_path: Pat
     with pytest.raises(ChecksumError) as e:
         CacheReader(str(path)).read_rows(16, 20, ["inputs/image", "teacher/hidden"], views=True)
     assert (e.value.array, e.value.row) == ("inputs/image", 18)
+
+
+@pytest.mark.parametrize("url", [False, True], ids=["path", "file-url"])
+def test_iter_shards_is_every_shard_in_order(cache, url: bool) -> None:
+    """The sequential pass with read-ahead delivers exactly the data written, shard after shard, in the
+    order asked, for any subset of shards and arrays, as numpy or torch."""
+    import torch
+
+    path, data = cache
+    location = f"file://{path}" if url else str(path)
+    got = list(CacheReader(location).iter_shards())
+    assert [len(g["index/frame"]) for g in got] == [16, 16, 16, 2]
+    for name, want in data.items():
+        assert np.array_equal(as_bytes(np.concatenate([g[name] for g in got])), as_bytes(want)), name
+    some = list(CacheReader(location).iter_shards(["inputs/image"], shards=[3, 0, 3]))
+    assert [sorted(g) for g in some] == [["inputs/image"]] * 3
+    for g, s in zip(some, [3, 0, 3], strict=True):
+        assert np.array_equal(g["inputs/image"], data["inputs/image"][s * S:(s + 1) * S]), s
+    (t,) = CacheReader(location).iter_shards(["teacher/hidden"], shards=[1], torch=True)
+    assert t["teacher/hidden"].dtype == torch.bfloat16
+    got = as_bytes(t["teacher/hidden"].view(torch.int16).numpy())
+    assert np.array_equal(got, as_bytes(data["teacher/hidden"][16:32]))
+    assert list(CacheReader(location).iter_shards(shards=[])) == []
+
+
+def test_iter_shards_delivers_the_shards_before_a_damaged_one(tmp_path: Path) -> None:
+    """A damaged row is raised when its shard is asked for (the one read ahead is not raised early); a
+    shard out of range fails before anything is read."""
+    data = make_data(np.random.default_rng(5))
+    path = tmp_path / "c.zarr"
+    write_cache(path, data, shard_rows=S, chunk_rows=CHUNKS)
+    damage_rows(path, "inputs/image", [18, 23])
+    it = CacheReader(str(path)).iter_shards()
+    first = next(it)  # shard 1 is being read (and fails) on the read-ahead thread meanwhile
+    assert np.array_equal(first["inputs/image"], data["inputs/image"][:16])
+    with pytest.raises(ChecksumError) as e:
+        next(it)
+    assert (e.value.array, e.value.shard, e.value.row) == ("inputs/image", 1, 18)
+    with pytest.raises(IndexError, match="shard 4 out of range"):
+        next(CacheReader(str(path)).iter_shards(shards=[0, 4]))

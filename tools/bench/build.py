@@ -2,16 +2,20 @@
 
     ./dev bench build [--episodes 40] [--teacher synthetic-oft] [--workers 2]
 
-1. decode alone: the build's DataLoader (PreparedRows: lerobot decode + teacher.prepare) iterated
-   with the same workers and batches, results dropped;
+1. decode alone: the build's own DataLoader (``cachekit.build._start_loader``: PreparedRows, lerobot
+   decode + teacher.prepare, the build's worker start method) with the same workers and batches,
+   results kept in memory; its time to the first batch is the workers' start-up;
 2. forward alone: teacher.forward over the same prepared batches, held in memory beforehand;
 3. the full build (fresh output), same batches.
 
 The three run side by side in each of ``--rounds`` rounds (default 3), so outside load on a shared
 machine hits them alike; prints each round's wall times and build / max(decode, forward), and the
-median and range of that ratio; the target is <= 1.05: the build's overlap of decode, teacher and
-writing hides everything but the slower stage. Times exclude interpreter start-up and imports (all
-run in this process). ``--phases``: one more build under cProfile, the time of each phase (teacher
+median and range of that ratio, and build - max(...) in seconds (the fixed costs a short build
+shows: dataset open and checks, codec auto, store creation); the target is <= 1.05: the build's
+overlap of decode, teacher and writing hides everything but the slower stage. Times exclude
+interpreter start-up and imports (all run in this process, whose fork server is started before
+round 1 and warmed by one untimed pass over the first shard, as the first build of a process
+starts it). ``--phases``: one more build under cProfile, the time of each phase (teacher
 load, dataset open and checks, codec auto, store creation, the loop, sealing).
 """
 
@@ -28,10 +32,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch
 
-from cachekit.build import BuildOptions, _batches, build
-from cachekit.source import PreparedRows, collate_rows, open_source
+from cachekit.build import BuildOptions, _start_loader, build
+from cachekit.source import open_source
 from cachekit.teachers import load_teacher
 from cachekit.toy import make_toy_dataset
+from cachekit.workers import decode_context
 
 
 def main() -> None:
@@ -52,25 +57,24 @@ def main() -> None:
     teacher = load_teacher(a.teacher)
     source = open_source(str(ds), teacher)
     teacher.bind(source.role_stats())
-    plan = _batches(range(-(-source.rows // a.shard_rows)), a.shard_rows, source.rows, a.batch_size)
-
-    def loader() -> torch.utils.data.DataLoader:
-        return torch.utils.data.DataLoader(
-            PreparedRows(source, teacher),
-            batch_sampler=[i for _, i in plan],
-            num_workers=a.workers,
-            collate_fn=collate_rows,
-            prefetch_factor=4 if a.workers else None,
-            multiprocessing_context="spawn" if a.workers else None,
-        )
-
     out = work / "cache.zarr"
     opts = BuildOptions(dataset=str(ds), teacher=a.teacher, out=str(out), batch_size=a.batch_size,
                         shard_rows=a.shard_rows, num_workers=a.workers, progress=False)
-    rounds: list[tuple[float, float, float]] = []
+    shards = list(range(-(-source.rows // a.shard_rows)))
+    if a.workers:  # the process's fork server, started once (by the first build of a process), untimed
+        decode_context()
+        for _ in _start_loader(source, teacher, shards[:1], 0, opts) or ():
+            pass
+
+    rounds: list[tuple[float, float, float, float]] = []
     for _ in range(a.rounds):  # each round measures all three side by side: outside load hits them alike
         t0 = time.perf_counter()
-        batches = [{k: torch.from_numpy(v) for k, v in b.items() if k.startswith("inputs/")} for b in loader()]
+        stream = _start_loader(source, teacher, shards, 0, opts)  # the build's own decode workers and batches
+        batches = []
+        t_first = 0.0
+        for b in stream or ():
+            batches.append({k: torch.from_numpy(v) for k, v in b.items() if k.startswith("inputs/")})
+            t_first = t_first or time.perf_counter() - t0
         t_decode = time.perf_counter() - t0
         teacher.forward(batches[0])
         t0 = time.perf_counter()
@@ -81,18 +85,20 @@ def main() -> None:
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
         build(opts, log=lambda s: None)
-        rounds.append((t_decode, t_forward, time.perf_counter() - t0))
+        rounds.append((t_first, t_decode, t_forward, time.perf_counter() - t0))
     print(
         f"rows {source.rows}, teacher {a.teacher}, workers {a.workers}, batch {a.batch_size}, shard rows {a.shard_rows}"
     )
-    print(f"{'round':6} {'decode+prepare alone s':>23} {'forward alone s':>16} {'build s':>8} {'build / max':>12}")
-    ratios = []
-    for i, (t_decode, t_forward, t_build) in enumerate(rounds, 1):
+    print(f"{'round':6} {'decode: first batch s':>22} {'decode+prepare alone s':>23} {'forward alone s':>16} "
+          f"{'build s':>8} {'build / max':>12} {'build - max s':>14}")
+    ratios, extra = [], []
+    for i, (t_first, t_decode, t_forward, t_build) in enumerate(rounds, 1):
         ratios.append(t_build / max(t_decode, t_forward))
-        print(f"{i:<6} {t_decode:23.2f} {t_forward:16.2f} {t_build:8.2f} {ratios[-1]:12.3f}")
-    ratios.sort()
-    median = (ratios[(len(ratios) - 1) // 2] + ratios[len(ratios) // 2]) / 2
-    print(f"build / max(decode, forward): median {median:.3f}, range {ratios[0]:.3f}-{ratios[-1]:.3f} (target <= 1.05)")
+        extra.append(t_build - max(t_decode, t_forward))
+        print(f"{i:<6} {t_first:22.2f} {t_decode:23.2f} {t_forward:16.2f} {t_build:8.2f} {ratios[-1]:12.3f} "
+              f"{extra[-1]:14.2f}")
+    print(f"build / max(decode, forward): median {_median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f} "
+          f"(target <= 1.05); build - max: median {_median(extra):.2f} s")
     if a.phases:  # where a build's fixed costs go: one more build under cProfile (main thread)
         import cProfile
         import pstats
@@ -110,6 +116,11 @@ def main() -> None:
         for (file, _line, fn), row in stats.items():
             if fn in phases and "cachekit" in file:
                 print(f"  {phases[fn]:32} {row[3]:7.2f}  ({fn}, {Path(file).name})")
+
+
+def _median(v: list[float]) -> float:
+    v = sorted(v)
+    return (v[(len(v) - 1) // 2] + v[len(v) // 2]) / 2
 
 
 if __name__ == "__main__":

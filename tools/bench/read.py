@@ -19,8 +19,11 @@ What it measures
     source bit for bit (xxh3-64 of the bytes), so no reader is timed reading nothing.
 
     Readers (all deliver numpy arrays in process memory):
-      ck-<variant>         cachekit ``CacheReader.read_shard`` over all shards, verify=True (default)
-      ck-<variant>-noverify the same with verify=False
+      ck-<variant>         cachekit ``CacheReader.iter_shards()``, verify=True (default): the sequential
+                           pass, each next shard read and verified on a thread while the consumer
+                           reads the current one
+      ck-<variant>-shards  ``CacheReader.read_shard`` shard after shard, verified (no read-ahead)
+      ck-<variant>-noverify ``iter_shards`` with verify=False
       memmap               one .npy per array, np.load(mmap_mode="r"), views per batch (the fastest consumer:
                            no copy, the probe reads the mapped bytes)
       zarr-<variant>       zarr-python ``zarr.open_array(store, path=name)[start:stop]`` per shard
@@ -155,14 +158,15 @@ def build_cachekit(path: str, data: dict[str, np.ndarray], variant: str, a: argp
     C.write_cachekit(path, data, C.specs(hidden, frames, a.chunk_rows, a.shard_rows, data), a.shard_rows)
 
 
-def pass_cachekit(path: str, verify: bool, rows: int) -> Callable[[], Probe]:
+def pass_cachekit(path: str, verify: bool, rows: int, *, ahead: bool = True) -> Callable[[], Probe]:
     from cachekit.reader import CacheReader
 
     def run() -> Probe:
         r = CacheReader(path, verify=verify)
         p = Probe(rows)
-        for s in range(r.num_shards):
-            p.batch(r.shard_range(s)[0], r.read_shard(s))
+        shards = r.iter_shards() if ahead else (r.read_shard(s) for s in range(r.num_shards))
+        for s, arrays in enumerate(shards):
+            p.batch(r.shard_range(s)[0], arrays)
         return p
 
     return run
@@ -378,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     variants = [v for v in a.variants.split(",") if v]
     readers: list[str] = []
     for v in variants:
-        readers += [f"ck-{v}", f"ck-{v}-noverify"]
+        readers += [f"ck-{v}", f"ck-{v}-shards", f"ck-{v}-noverify"]
     readers += ["memmap"]
     readers += [f"zarr-{v}" for v in variants] + [f"ts-{v}" for v in variants]
     readers += ["mds", "wds", "hf", "hf-native"]
@@ -416,7 +420,8 @@ def main(argv: list[str] | None = None) -> int:
             readers = [
                 r
                 for r in readers
-                if r not in {f"ck-{same[0]}", f"ck-{same[0]}-noverify", f"zarr-{same[0]}", f"ts-{same[0]}"}
+                if r not in {f"ck-{same[0]}", f"ck-{same[0]}-shards", f"ck-{same[0]}-noverify", f"zarr-{same[0]}",
+                             f"ts-{same[0]}"}
             ]
         print(
             f"auto (the build's default) stores {labels['auto']}" + (f", as variant {same[0]} does" if same else ""),
@@ -454,7 +459,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in readers:
         if name.startswith("ck-"):
             v = name.split("-")[1]
-            fns[name] = pass_cachekit(ensure(f"ck-{v}"), not name.endswith("-noverify"), a.rows)
+            fns[name] = pass_cachekit(ensure(f"ck-{v}"), not name.endswith("-noverify"), a.rows,
+                                      ahead=not name.endswith("-shards"))
         elif name == "memmap":
             fns[name] = pass_memmap(ensure("memmap"), a.rows, a.shard_rows)
         elif name.startswith("zarr-"):
@@ -627,6 +633,8 @@ def main(argv: list[str] | None = None) -> int:
             lines.append([f"{tag} / hf-native (HF with native dtypes)", *ratio(n, "hf-native", 3.0, "(>= 3x)")])
         if "memmap" in results:
             lines.append([f"{tag} / memmap (both read every byte)", *ratio(n, "memmap", 0.4, ">= 0.40")])
+        if f"{n}-shards" in results:
+            lines.append([f"{n} / {n}-shards (gain of the read-ahead)", *ratio(n, f"{n}-shards", None, "")])
         if f"{n}-noverify" in results:
             lines.append([f"{n} / {n}-noverify (cost of verification)", *ratio(n, f"{n}-noverify", None, "")])
         if f"ts-{v}" in results:
