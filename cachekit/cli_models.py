@@ -492,7 +492,7 @@ def add_model_commands(sub: Any) -> None:
         "--workers",
         type=int,
         default=2,
-        help="processes for the recovery runs (default 2, this machine's cores; "
+        help="processes for the recovery runs, evaluations and rollouts (default 2, this machine's cores; "
         "1: in this process); the results do not depend on it",
     )
     m.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -78,7 +78,7 @@ class PaperOptions(Options):
     fresh: bool = False
     progress: bool = True
     verify: bool = True  #: verify + recompute the teacher cache bitwise (the original demo's check)
-    #: processes for the independent recovery runs (2: this machine's cores; 1: in this process)
+    #: processes for the recovery runs, evaluations and rollouts (2: this machine's cores; 1: in this process)
     workers: int = Field(2, ge=1)
 
     @field_validator("ratios")
@@ -193,18 +193,47 @@ def _recover(
     return final
 
 
-def _recover_all(jobs: dict[Any, tuple[Path, Path, str, Path]], o: PaperOptions) -> dict[Any, Path]:
-    """Every recovery run of the grid; independent runs (each seeded, one CPU thread) go to ``o.workers``
-    spawned processes, so the result does not depend on how many there are."""
+def _recover_all(jobs: dict[Any, tuple[Path, Path, str, Path]], o: PaperOptions, pool: Any) -> dict[Any, Path]:
+    """Every recovery run of the grid (independent, each seeded, one CPU thread), on ``pool`` when given."""
     kw: dict[str, Any] = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False)
-    if o.workers <= 1 or len(jobs) <= 1:
+    if pool is None:
         return {key: _recover(*job, seed=key[2], progress=o.progress, **kw) for key, job in jobs.items()}
+    futures = {key: pool.submit(_recover, *job, seed=key[2], progress=False, **kw) for key, job in jobs.items()}
+    return {key: f.result() for key, f in futures.items()}
+
+
+def _map(pool: Any, fn: Callable[..., Any], jobs: dict[str, tuple[Any, ...]]) -> dict[str, Any]:
+    """``fn(*args)`` for every job, on ``pool``'s processes when given (one CPU thread each), in job order."""
+    if pool is None:
+        return {key: fn(*args) for key, args in jobs.items()}
+    futures = {key: pool.submit(_one_thread, fn, *args) for key, args in jobs.items()}
+    return {key: f.result() for key, f in futures.items()}
+
+
+def _one_thread(fn: Callable[..., Any], *args: Any) -> Any:
+    import torch
+
+    torch.set_num_threads(1)  # as in the demo's own process: the same numbers in any process
+    return fn(*args)
+
+
+@contextmanager
+def _processes(o: PaperOptions) -> Iterator[Any]:
+    """``o.workers`` spawned processes shared by the recovery, evaluation and rollout stages (None: this one)."""
+    if o.workers <= 1:
+        yield None
+        return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=o.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {key: pool.submit(_recover, *job, seed=key[2], progress=False, **kw) for key, job in jobs.items()}
-        return {key: f.result() for key, f in futures.items()}
+        yield pool
+
+
+def _evaluate(heldout: Path, model: Path) -> dict[str, Any]:
+    from .recover.evaluate import evaluate
+
+    return evaluate(str(heldout), str(model))
 
 
 def _rollout(model: str, cache: Path, out: Path, o: PaperOptions) -> Any:
@@ -231,7 +260,6 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     from .loop.stats import compare
     from .prune.run import PruneOptions, prune
     from .recompute import recompute
-    from .recover.evaluate import evaluate
     from .teachers import load_teacher, save_teacher
     from .verify import verify
 
@@ -292,31 +320,27 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
                 rec = json.loads((d / "pruning.json").read_text())
                 students[(c, r)] = {"dir": d, "effective": rec["effective_reduction"]}
                 log(f"{c} {r:.0%}: effective reduction {rec['effective_reduction']:.1%}")
-    with stage(
-        f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {list(o.recovery_seeds)}, {o.workers} process(es)"
-    ):
-        jobs = {((c, r), obj, k): (cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}")
-                for (c, r), s in students.items() for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
-        finals = _recover_all(jobs, o)
-        for (c, r), s in students.items():
-            s["runs"] = {(obj, k): finals[((c, r), obj, k)] for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
-    with stage("offline evaluation on held-out episodes"):
-        offline = {"teacher": evaluate(str(heldout), str(trained))}
-        for (c, r), s in students.items():
-            key = f"{c}-{round(100 * r)}"
-            offline[key] = evaluate(str(heldout), str(s["dir"]))
-            for (obj, k), final in s["runs"].items():
-                offline[f"{key}-{obj}-s{k}"] = evaluate(str(heldout), str(final))
-    with stage(f"closed loop: {o.rollout_episodes} initial states x {o.variants} variants per model, paired"):
-        roll = out / "rollouts"
-        expert = _rollout("expert", cache, roll / "expert", o)
-        teacher = _rollout(str(trained), cache, roll / "teacher", o)
-        outcomes = {}
+    with _processes(o) as pool:  # independent runs and measurements, each seeded: the same results in any process
+        seeds = list(o.recovery_seeds)
+        with stage(f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {seeds}, {o.workers} process(es)"):
+            jobs = {((c, r), obj, k): (cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}")
+                    for (c, r), s in students.items() for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
+            finals = _recover_all(jobs, o, pool)
+            for (c, r), s in students.items():
+                s["runs"] = {(obj, k): finals[((c, r), obj, k)] for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
+        models: dict[str, str] = {"teacher": str(trained)}
         for (c, r), s in students.items():
             key = f"{c}-{round(100 * r)}"
-            outcomes[key] = _rollout(str(s["dir"]), cache, roll / key, o)
-            for (obj, k), final in s["runs"].items():
-                outcomes[f"{key}-{obj}-s{k}"] = _rollout(str(final), cache, roll / f"{key}-{obj}-s{k}", o)
+            models[key] = str(s["dir"])
+            models.update({f"{key}-{obj}-s{k}": str(final) for (obj, k), final in s["runs"].items()})
+        with stage("offline evaluation on held-out episodes"):
+            offline = _map(pool, _evaluate, {name: (heldout, Path(m)) for name, m in models.items()})
+        with stage(f"closed loop: {o.rollout_episodes} initial states x {o.variants} variants per model, paired"):
+            roll = out / "rollouts"
+            quiet = o if pool is None else o.model_copy(update={"progress": False})  # no bars from other processes
+            outcomes = _map(pool, _rollout, {name: (m, cache, roll / name, quiet)
+                                             for name, m in {"expert": "expert", **models}.items()})
+            expert, teacher = outcomes.pop("expert"), outcomes.pop("teacher")
     with stage("table and plot"):
         rows = []
         for (c, r), s in students.items():

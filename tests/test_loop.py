@@ -480,7 +480,9 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path, family):
         stats["q99"] == np.quantile(actions, 0.99, axis=0).tolist()
         and stats["q01"] == np.quantile(actions, 0.01, axis=0).tolist()
     )
-    again = run_paper(PaperOptions(out=str(out), **opts), log=lambda s: None)  # finished stages are reused: same table
+    # finished stages are reused (rollouts, runs); the held-out evaluations run again, here in this process
+    # (the first run had them in 2 spawned ones): the same table, bit for bit
+    again = run_paper(PaperOptions(out=str(out), workers=1, **opts), log=lambda s: None)
     assert again["rows"] == json.loads(json.dumps(res["rows"], default=str))
     bad = run_cli("demo", "--out", str(tmp_path / "x"), "--ratios", "100", check=2)
     assert "--ratio" in bad.stderr
