@@ -38,6 +38,7 @@ import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, cast
 
@@ -193,28 +194,20 @@ def _recover(
     return final
 
 
-def _recover_all(jobs: dict[Any, tuple[Path, Path, str, Path]], o: PaperOptions, pool: Any) -> dict[Any, Path]:
-    """Every recovery run of the grid (independent, each seeded, one CPU thread), on ``pool`` when given."""
-    kw: dict[str, Any] = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False)
+def _map(pool: Any, jobs: dict[Any, Callable[[], Any]]) -> dict[Any, Any]:
+    """Run every job (a picklable ``functools.partial``), on ``pool``'s processes when given (one CPU
+    thread each, as in the demo's own process: the same numbers in any process); results in job order."""
     if pool is None:
-        return {key: _recover(*job, seed=key[2], progress=o.progress, **kw) for key, job in jobs.items()}
-    futures = {key: pool.submit(_recover, *job, seed=key[2], progress=False, **kw) for key, job in jobs.items()}
+        return {key: job() for key, job in jobs.items()}
+    futures = {key: pool.submit(_one_thread, job) for key, job in jobs.items()}
     return {key: f.result() for key, f in futures.items()}
 
 
-def _map(pool: Any, fn: Callable[..., Any], jobs: dict[str, tuple[Any, ...]]) -> dict[str, Any]:
-    """``fn(*args)`` for every job, on ``pool``'s processes when given (one CPU thread each), in job order."""
-    if pool is None:
-        return {key: fn(*args) for key, args in jobs.items()}
-    futures = {key: pool.submit(_one_thread, fn, *args) for key, args in jobs.items()}
-    return {key: f.result() for key, f in futures.items()}
-
-
-def _one_thread(fn: Callable[..., Any], *args: Any) -> Any:
+def _one_thread(job: Callable[[], Any]) -> Any:
     import torch
 
-    torch.set_num_threads(1)  # as in the demo's own process: the same numbers in any process
-    return fn(*args)
+    torch.set_num_threads(1)
+    return job()
 
 
 @contextmanager
@@ -323,9 +316,15 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     with _processes(o) as pool:  # independent runs and measurements, each seeded: the same results in any process
         seeds = list(o.recovery_seeds)
         with stage(f"recover: sft and sft+kd, {o.recovery_steps} steps, seeds {seeds}, {o.workers} process(es)"):
-            jobs = {((c, r), obj, k): (cache, s["dir"], obj, out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}")
-                    for (c, r), s in students.items() for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
-            finals = _recover_all(jobs, o, pool)
+            kw: dict[str, Any] = dict(steps=o.recovery_steps, lr=o.recovery_lr, batch_size=o.batch_size, full=False,
+                                      progress=o.progress and pool is None)  # no bars from other processes
+            jobs: dict[Any, Callable[[], Any]] = {}
+            for (c, r), s in students.items():
+                for obj in ("sft", "sft+kd"):
+                    for k in seeds:
+                        run = out / "runs" / f"{c}-{round(100 * r)}-{obj}-s{k}"
+                        jobs[((c, r), obj, k)] = partial(_recover, cache, s["dir"], obj, run, seed=k, **kw)
+            finals = _map(pool, jobs)
             for (c, r), s in students.items():
                 s["runs"] = {(obj, k): finals[((c, r), obj, k)] for obj in ("sft", "sft+kd") for k in o.recovery_seeds}
         models: dict[str, str] = {"teacher": str(trained)}
@@ -334,12 +333,12 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
             models[key] = str(s["dir"])
             models.update({f"{key}-{obj}-s{k}": str(final) for (obj, k), final in s["runs"].items()})
         with stage("offline evaluation on held-out episodes"):
-            offline = _map(pool, _evaluate, {name: (heldout, Path(m)) for name, m in models.items()})
+            offline = _map(pool, {name: partial(_evaluate, heldout, Path(m)) for name, m in models.items()})
         with stage(f"closed loop: {o.rollout_episodes} initial states x {o.variants} variants per model, paired"):
             roll = out / "rollouts"
             quiet = o if pool is None else o.model_copy(update={"progress": False})  # no bars from other processes
-            outcomes = _map(pool, _rollout, {name: (m, cache, roll / name, quiet)
-                                             for name, m in {"expert": "expert", **models}.items()})
+            outcomes = _map(pool, {name: partial(_rollout, m, cache, roll / name, quiet)
+                                   for name, m in {"expert": "expert", **models}.items()})
             expert, teacher = outcomes.pop("expert"), outcomes.pop("teacher")
     with stage("table and plot"):
         rows = []
