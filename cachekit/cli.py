@@ -35,11 +35,10 @@ def cmd_toy_dataset(a: argparse.Namespace) -> int:
     """Write the embedded toy LeRobot dataset."""
     from .toy import make_toy_dataset
 
-    root = make_toy_dataset(
-        a.out, episodes=a.episodes, seed=a.seed, image_size=a.image_size, fps=a.fps, max_steps=a.max_steps
-    )
+    root = make_toy_dataset(a.out, episodes=a.episodes, seed=a.seed, image_size=a.image_size, fps=a.fps,
+                            max_steps=a.max_steps, goal_camera=a.goal_camera)
     result = {"root": str(root), "episodes": a.episodes, "seed": a.seed, "image_size": a.image_size, "fps": a.fps,
-              "max_steps": a.max_steps}
+              "max_steps": a.max_steps, "goal_camera": a.goal_camera}
     _emit(result, a.json, f"wrote toy LeRobot dataset ({a.episodes} episodes, seed {a.seed}) to {root}")
     return 0
 
@@ -301,6 +300,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--fps", type=int, default=10, help="frames per second recorded (default 10, as the LIBERO ports)")
     t.add_argument("--max-steps", type=int, default=60, help="episode cap in steps (default 60, the toy world's; "
                    "an episode ends 3 frames after the expert first succeeds)")
+    t.add_argument("--goal-camera", action="store_true", help="also record observation.images.goal_image, the "
+                   "CogACT toy teacher's view (centred on the end effector, only the named target drawn)")
     t.add_argument("--json", action="store_true", help="print the result as JSON")
     t.set_defaults(func=cmd_toy_dataset)
 

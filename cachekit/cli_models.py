@@ -56,6 +56,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
         seed=a.seed,
         episodes=a.episodes,
         teacher_steps=a.teacher_steps,
+        vlm_steps=a.vlm_steps,
         ratios=tuple(parse_ratios(a.ratios)),
         criteria=tuple(c.strip() for c in a.criteria.split(",") if c.strip()),
         recovery_seeds=tuple(int(k) for k in a.recovery_seeds.split(",")),
@@ -72,10 +73,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 def cmd_rollout(a: argparse.Namespace) -> int:
     """Closed-loop episodes of one model from a seeded list of initial states; outcomes as CSV and JSON."""
-    from .loop.policy import load_policy
+    from .loop.policy import load_policy, parse_cameras
     from .loop.rollout import rollout, write_outcomes
 
-    policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device, storage_options=storage_options(a))
+    policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device, storage_options=storage_options(a),
+                         cameras=parse_cameras(a.map))
     rep = rollout(policy, env=a.env, episodes=a.episodes, variants=a.variants, seed=a.seed, max_steps=a.max_steps,
                   progress=not a.quiet)
     js, cs = write_outcomes(rep, a.out)
@@ -220,6 +222,11 @@ def _loop_parsers(sub: Any) -> None:
         "--max-steps", type=int, help="episode cap (default: the world's; 60 for toy, the toy dataset's cap)"
     )
     r.add_argument("--device", help="torch device of the model (default: the current GPU, else the CPU)")
+    r.add_argument(
+        "--map", action="append", default=[], metavar="ROLE=KEY",
+        help="feed camera ROLE (primary, wrist) from observation KEY, as the model's build mapped it (default "
+        "primary=image, wrist=wrist_image; the toy CogACT teacher: primary=goal_image); repeatable",
+    )
     add_storage_flags(r, "a --stats cache")
     r.add_argument(
         "--out", required=True, help="outcomes: writes OUT.json and OUT.csv (a .json/.csv suffix is replaced)"
@@ -458,7 +465,15 @@ def add_model_commands(sub: Any) -> None:
         "--teacher-steps",
         type=int,
         default=2000,
-        help="SFT steps (batch 8) training the toy teacher from its random init (default 2000)",
+        help="steps (batch 8) training the toy teacher from its random init (default 2000; OFT: SFT of the whole "
+        "model; CogACT: its DiT on the cached cognition features, after --vlm-steps)",
+    )
+    m.add_argument(
+        "--vlm-steps",
+        type=int,
+        default=3000,
+        help="CogACT only: steps (batch 16) pre-training the toy VLM on rendered scenes before its DiT is trained "
+        "(default 3000; cachekit.toy_cogact)",
     )
     m.add_argument(
         "--ratios", default="0.3,0.6,0.9", help="nominal pruning ratios (default 0.3,0.6,0.9: mild to collapse)"

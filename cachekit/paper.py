@@ -5,9 +5,11 @@ one output directory::
 
     dataset/ heldout/        toy LeRobot datasets: training episodes (seed S) and held-out ones (seed S+1)
     teachers/init            the toy-oft (or toy-cogact) preset, seeded random weights
+    teachers/vlm             (CogACT) the preset's VLM pre-trained on rendered scenes (cachekit.toy_cogact)
     caches/init.zarr         its cache of the training episodes: inputs and targets (states unused)
-    runs/teacher/            the teacher trained by recovery's SFT, full fine-tuning, from that cache
-    teachers/trained         its final checkpoint: the teacher of everything below
+    runs/teacher/            (OFT) the teacher trained by recovery's SFT, full fine-tuning, from that cache
+    teachers/trained         (CogACT) the VLM with its DiT trained on that cache's cognition features
+                             the trained teacher (OFT: runs/teacher/final) is the teacher of everything below
     caches/teacher.zarr      the trained teacher's cache (verified, then recomputed bitwise)
     caches/heldout.zarr      its cache of the held-out episodes (offline evaluation)
     students/C-R             pruned at nominal ratio R by criterion C (action-taylor, magnitude)
@@ -26,6 +28,10 @@ effector's x spans [-0.28, 0.43] where it reaches +-0.9): BOUNDS_Q99 would clip 
 most positions. The demo rewrites ``meta/stats.json``'s q01/q99 of ``action`` and
 ``observation.state`` as quantiles over all frames (what OpenVLA's dataset statistics are) before
 building; the world, the expert and the task are untouched.
+
+The CogACT family (``--family cogact``) reads no proprio, so its toy teacher sees the toy world's
+goal view (``observation.images.goal_image``, built and rolled out as its primary camera) and is made
+as upstream's is, at toy scale: a VLM pre-trained first, then the DiT (:mod:`cachekit.toy_cogact`).
 
 Determinism: everything derives from ``seed``; the CPU runs one intra-op thread (as builds do), so
 a rerun gives identical caches, students, outcomes and tables (wall times aside).
@@ -64,8 +70,10 @@ class PaperOptions(Options):
     seed: int = 0
     episodes: int = Field(48, ge=1)  #: training episodes of the toy dataset
     heldout_episodes: int = Field(8, ge=1)  #: held-out episodes (offline evaluation)
-    teacher_steps: int = Field(2000, ge=1)  #: SFT steps that train the toy teacher from its random init
+    teacher_steps: int = Field(2000, ge=1)  #: steps training the toy teacher (OFT: SFT of all; CogACT: its DiT)
     teacher_lr: float = 1e-3
+    #: CogACT: pre-training steps of the toy VLM on rendered scenes before the DiT is trained (cachekit.toy_cogact)
+    vlm_steps: int = Field(3000, ge=1)
     batch_size: int = Field(8, ge=1)
     ratios: tuple[float, ...] = Field((0.3, 0.6, 0.9), min_length=1)
     criteria: tuple[str, ...] = Field(("action-taylor", "magnitude"), min_length=1)
@@ -126,17 +134,21 @@ class _Stages:
         self.seconds[name] = round(self.seconds.get(name, 0.0) + time.perf_counter() - t0, 2)
 
 
-def _dataset(root: Path, episodes: int, seed: int) -> Path:
+#: Camera role -> toy dataset key per family, where it is not the default (CogACT sees the goal view).
+_BUILD_CAMERAS = {"oft": {}, "cogact": {"primary": "observation.images.goal_image"}}
+
+
+def _dataset(root: Path, episodes: int, seed: int, goal_camera: bool = False) -> Path:
     from .toy import make_toy_dataset
 
     if not (root / "meta" / "info.json").exists():
         shutil.rmtree(root, ignore_errors=True)  # an interrupted earlier generation
-        make_toy_dataset(root, episodes=episodes, seed=seed)
+        make_toy_dataset(root, episodes=episodes, seed=seed, goal_camera=goal_camera)
         pool_quantiles(root)
     return root
 
 
-def _build(dataset: Path, teacher: Path, out: Path, batch_size: int) -> Path:
+def _build(dataset: Path, teacher: Path, out: Path, batch_size: int, cameras: dict[str, str] | None = None) -> Path:
     from .build import BuildOptions, build
 
     build(
@@ -144,6 +156,7 @@ def _build(dataset: Path, teacher: Path, out: Path, batch_size: int) -> Path:
             dataset=str(dataset),
             teacher=str(teacher),
             out=str(out),
+            key_overrides=cameras or {},
             resume=True,
             shard_rows=64,
             num_workers=0,
@@ -194,6 +207,25 @@ def _recover(
     return final
 
 
+def _cogact_teacher(data: Path, init: Path, out: Path, o: PaperOptions) -> Path:
+    """The CogACT toy teacher (:mod:`cachekit.toy_cogact`): the preset's VLM pre-trained on rendered scenes
+    (``teachers/vlm``), its cache, then the DiT trained from the cached cognition features (``teachers/trained``)."""
+    from .teachers import load_teacher, save_teacher
+    from .toy_cogact import pretrain_vlm, train_action_head
+
+    vlm, trained = out / "teachers" / "vlm", out / "teachers" / "trained"
+    if not (vlm / "config.json").exists():
+        t = cast("PrismaticTeacher", load_teacher(str(init)))
+        pretrain_vlm(t, steps=o.vlm_steps, seed=o.seed)
+        save_teacher(t, vlm, overwrite=True)
+    if not (trained / "config.json").exists():
+        cache = _build(data, vlm, out / "caches" / "init.zarr", o.batch_size, _BUILD_CAMERAS["cogact"])
+        t = cast("PrismaticTeacher", load_teacher(str(vlm)))
+        train_action_head(t, str(cache), steps=o.teacher_steps, lr=o.teacher_lr, batch_size=o.batch_size, seed=o.seed)
+        save_teacher(t, trained, overwrite=True)
+    return trained
+
+
 def _map(pool: Any, jobs: dict[Any, Callable[[], Any]]) -> dict[Any, Any]:
     """Run every job (a picklable ``functools.partial``), on ``pool``'s processes when given (one CPU
     thread each, as in the demo's own process: the same numbers in any process); results in job order."""
@@ -235,7 +267,9 @@ def _rollout(model: str, cache: Path, out: Path, o: PaperOptions) -> Any:
 
     if (out.with_suffix(".json")).exists():
         return read_outcomes(out.with_suffix(".json"))
-    rep = rollout(load_policy(model, stats=str(cache), device="cpu"), episodes=o.rollout_episodes, variants=o.variants,
+    cameras = {role: key.removeprefix("observation.images.") for role, key in _BUILD_CAMERAS[o.family].items()}
+    rep = rollout(load_policy(model, stats=str(cache), device="cpu", cameras=cameras), episodes=o.rollout_episodes,
+                  variants=o.variants,
                   seed=o.seed + 1000, max_steps=o.max_steps, progress=o.progress)
     write_outcomes(rep, out)
     return rep.outcomes
@@ -264,20 +298,27 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     stage = _Stages(log)
     preset = f"toy-{o.family}"
 
+    cameras = _BUILD_CAMERAS[o.family]
     with stage("toy datasets (lerobot writer), pooled q01/q99"):
-        data = _dataset(out / "dataset", o.episodes, o.seed)
-        held = _dataset(out / "heldout", o.heldout_episodes, o.seed + 1)
-    with stage(f"teacher: {preset} preset -> cache of inputs and targets -> SFT, full fine-tuning"):
+        data = _dataset(out / "dataset", o.episodes, o.seed, bool(cameras))
+        held = _dataset(out / "heldout", o.heldout_episodes, o.seed + 1, bool(cameras))
+    how = ("VLM pre-trained on rendered scenes -> cache -> DiT from the cached cognition features"
+           if o.family == "cogact" else "cache of inputs and targets -> SFT, full fine-tuning")
+    with stage(f"teacher: {preset} preset -> {how}"):
         init = out / "teachers" / "init"
         if not (init / "config.json").exists():
             save_teacher(cast("PrismaticTeacher", load_teacher(preset)), init, overwrite=True)  # a transformer preset
-        init_cache = _build(data, init, out / "caches" / "init.zarr", o.batch_size)
-        # the head trains too: a teacher learns from its random init (recovery's CogACT default freezes the DiT)
-        trained = _recover(init_cache, init, "sft", out / "runs" / "teacher", steps=o.teacher_steps, lr=o.teacher_lr,
-                           batch_size=o.batch_size, seed=o.seed, full=True, progress=o.progress, head="train")
+        if o.family == "cogact":
+            trained = _cogact_teacher(data, init, out, o)
+        else:
+            init_cache = _build(data, init, out / "caches" / "init.zarr", o.batch_size)
+            # the head trains too: a teacher learns from its random init
+            trained = _recover(init_cache, init, "sft", out / "runs" / "teacher", steps=o.teacher_steps,
+                               lr=o.teacher_lr, batch_size=o.batch_size, seed=o.seed, full=True, progress=o.progress,
+                               head="train")
     with stage("teacher cache: build, verify, recompute bitwise"):
-        cache = _build(data, trained, out / "caches" / "teacher.zarr", o.batch_size)
-        heldout = _build(held, trained, out / "caches" / "heldout.zarr", o.batch_size)
+        cache = _build(data, trained, out / "caches" / "teacher.zarr", o.batch_size, cameras)
+        heldout = _build(held, trained, out / "caches" / "heldout.zarr", o.batch_size, cameras)
         checks: dict[str, bool | str | None] = {"verify": True, "recompute": True}
         if o.verify:
             rep = verify(str(cache))
@@ -407,10 +448,12 @@ def _stars(p: float) -> str:
 def format_table(results: dict[str, Any]) -> str:
     """The paper's grid as Markdown (closed-loop success, %; held-out hidden-state MSE to the teacher)."""
     o = results["options"]
+    how = (f"VLM pre-trained {o.get('vlm_steps')} steps, DiT {o['teacher_steps']} steps on its cache"
+           if o["family"] == "cogact" else f"{o['teacher_steps']} SFT steps")
     lines = [
         f"Closed-loop success on {o['rollout_episodes']} x {o['variants']} paired toy episodes: scripted expert "
         f"{100 * results['expert_success']:.0f}%, teacher {100 * results['teacher_success']:.0f}% "
-        f"(toy-{o['family']}, {o['teacher_steps']} SFT steps). Recovery: {o['recovery_steps']} steps, "
+        f"(toy-{o['family']}, {how}). Recovery: {o['recovery_steps']} steps, "
         f"seeds {o['recovery_seeds']}; Δ = SFT+KD − SFT, stars when McNemar's exact test agrees in every seed.",
         "",
         "| criterion | nominal | effective | none | SFT | SFT+KD | Δ | hidden MSE none / SFT / SFT+KD |",

@@ -10,7 +10,9 @@ lerobot) and :func:`load_toy_dataset` opens the result offline.
 
 Features: ``observation.images.image`` and ``observation.images.wrist_image`` (video, ``(H, W, 3)``),
 ``observation.state`` (float32, 8) and ``action`` (float32, 7, LIBERO's
-``[dx, dy, dz, droll, dpitch, dyaw, gripper]``). Build one from the command line with::
+``[dx, dy, dz, droll, dpitch, dyaw, gripper]``); with ``goal_camera=True`` also
+``observation.images.goal_image``, the view the CogACT toy teacher sees (see :class:`ToyEnv`). Build one
+from the command line with::
 
     cachekit toy-dataset /tmp/toy --episodes 8 --seed 0
 
@@ -40,6 +42,7 @@ __all__ = [
     "ACTION_DIM",
     "COLORS",
     "COLOR_NAMES",
+    "GOAL_IMAGE_KEY",
     "IMAGE_KEY",
     "MAX_STEP",
     "STATE_DIM",
@@ -49,6 +52,7 @@ __all__ = [
     "ToyEnv",
     "episode_seed",
     "expert_action",
+    "goal_lens",
     "load_toy_dataset",
     "make_toy_dataset",
     "rollout_episode",
@@ -65,6 +69,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
 
 IMAGE_KEY = "observation.images.image"
 WRIST_IMAGE_KEY = "observation.images.wrist_image"
+GOAL_IMAGE_KEY = "observation.images.goal_image"
 STATE_DIM = 8
 ACTION_DIM = 7
 #: Largest per-step translation along each axis (world units); actions are clipped to it.
@@ -86,6 +91,8 @@ EE_MIN_START_DISTANCE = 0.5
 EXPERT_GAIN = 0.5
 EXPERT_NOISE = 0.005
 EXTRA_FRAMES_AFTER_SUCCESS = 3
+#: The goal view's lens, per axis: pixel offset ``u`` in [-1, 1] from its centre sees world offset ``a u + b u^3``.
+GOAL_LENS = (0.7, 1.3)
 # RGB codec preference: lerobot 0.6.1's default libsvtav1 (AV1), then fallbacks for PyAV builds without
 # it, limited to names lerobot's RGBEncoderConfig accepts (it rejects e.g. "libx264" and "mpeg4").
 PREFERRED_CODECS = ("libsvtav1", "h264", "libaom-av1", "hevc")
@@ -108,6 +115,10 @@ class ToyEnv:
       (grey while the gripper is open, white once closed).
     * ``"wrist_image"``: uint8 ``(S, S, 3)``, the same scene 3x zoomed and centred on the end effector
       (outside the arena is black).
+    * ``"goal_image"``: uint8 ``(S, S, 3)``, the CogACT toy teacher's camera (CogACT reads no proprio): centred
+      on the end effector (drawn as a ring), showing only the **named** target, through a lens that is
+      fine near the centre and wide at the edges (:func:`goal_lens`, world offsets up to 2 in view). The
+      target's position in it *is* the offset below: the same stand-in for perception, given as an image.
     * ``"state"``: float32 ``(8,)`` = ``[x, y, ox, oy, gripper, 0, 0, 0]``, where ``(ox, oy)`` is the
       offset from the end effector to the named target (world units) and ``gripper`` is -1 (open) or
       +1 (closed). The offset stands in for perception the demo's tiny teachers cannot learn in
@@ -249,26 +260,37 @@ class ToyEnv:
         wy = self.position[1] + self._gy / WRIST_ZOOM
         wrist = self._render_scene(wx, wy)
         self._draw_end_effector(wrist, wx, wy)
+        gx, gy = self.position[0] + goal_lens(self._gx), self.position[1] + goal_lens(self._gy)
+        goal = self._render_scene(gx, gy, only=self.task_index)
+        self._draw_end_effector(goal, gx, gy, ring=True)
         state = np.array(
             [*self.position, *(self.target - self.position), self.gripper, 0.0, 0.0, 0.0], dtype=np.float32
         )
-        return {"image": image, "wrist_image": wrist, "state": state}
+        return {"image": image, "wrist_image": wrist, "goal_image": goal, "state": state}
 
-    def _render_scene(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Arena and targets at the world coordinates ``(x, y)`` of each pixel centre."""
+    def _render_scene(self, x: np.ndarray, y: np.ndarray, only: int | None = None) -> np.ndarray:
+        """Arena and targets (target ``only`` alone when given) at the world coordinates ``(x, y)`` of each pixel."""
         image = np.empty(x.shape + (3,), dtype=np.uint8)
         inside = (np.abs(x) <= 1.0) & (np.abs(y) <= 1.0)
         image[...] = OUTSIDE_COLOR
         image[inside] = ARENA_COLOR
         r2 = TARGET_RADIUS**2
-        for name, (tx, ty) in zip(COLOR_NAMES, self.targets, strict=True):
-            image[(x - tx) ** 2 + (y - ty) ** 2 <= r2] = COLORS[name]
+        for k, (name, (tx, ty)) in enumerate(zip(COLOR_NAMES, self.targets, strict=True)):
+            if only is None or k == only:
+                image[(x - tx) ** 2 + (y - ty) ** 2 <= r2] = COLORS[name]
         return image
 
-    def _draw_end_effector(self, image: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
+    def _draw_end_effector(self, image: np.ndarray, x: np.ndarray, y: np.ndarray, ring: bool = False) -> None:
         ex, ey = self.position
         colour = EE_CLOSED_COLOR if self.gripper > 0 else EE_OPEN_COLOR
-        image[(x - ex) ** 2 + (y - ey) ** 2 <= EE_RADIUS**2] = colour
+        d2 = (x - ex) ** 2 + (y - ey) ** 2
+        image[(d2 <= EE_RADIUS**2) & (d2 >= (0.6 * EE_RADIUS) ** 2 if ring else True)] = colour
+
+
+def goal_lens(u: np.ndarray | float) -> np.ndarray:
+    """World offset seen at pixel offset ``u`` (in [-1, 1], per axis) from the goal view's centre: 0.7 u + 1.3 u^3."""
+    u = np.asarray(u, dtype=np.float64)
+    return GOAL_LENS[0] * u + GOAL_LENS[1] * u**3
 
 
 def expert_action(env: ToyEnv) -> np.ndarray:
@@ -337,7 +359,7 @@ def rollout_episode(seed: int, task_index: int, *, image_size: int = 64, max_ste
     Returns
     -------
     dict
-        ``"image"``, ``"wrist_image"`` (uint8 ``(T, S, S, 3)``), ``"state"`` (float32 ``(T, 8)``),
+        ``"image"``, ``"wrist_image"``, ``"goal_image"`` (uint8 ``(T, S, S, 3)``), ``"state"`` (float32 ``(T, 8)``),
         ``"action"`` (float32 ``(T, 7)``), ``"targets"`` (``(4, 2)``), ``"task"`` (str) and
         ``"success_step"`` (the frame whose action first reached success, or None).
     """
@@ -345,11 +367,11 @@ def rollout_episode(seed: int, task_index: int, *, image_size: int = 64, max_ste
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     env = ToyEnv(image_size)
     obs = env.reset(seed, task_index)
-    frames: dict[str, list[np.ndarray]] = {"image": [], "wrist_image": [], "state": [], "action": []}
+    frames: dict[str, list[np.ndarray]] = {"image": [], "wrist_image": [], "goal_image": [], "state": [], "action": []}
     success_step: int | None = None
     for t in range(int(max_steps)):
         action = expert_action(env)
-        for key in ("image", "wrist_image", "state"):
+        for key in ("image", "wrist_image", "goal_image", "state"):
             frames[key].append(obs[key])
         frames["action"].append(action)
         if success_step is not None and t - success_step >= EXTRA_FRAMES_AFTER_SUCCESS:
@@ -362,25 +384,15 @@ def rollout_episode(seed: int, task_index: int, *, image_size: int = 64, max_ste
     return out
 
 
-def toy_features(image_size: int = 64) -> dict[str, dict]:
-    """The LeRobot feature specification of the toy dataset.
-
-    Parameters
-    ----------
-    image_size : int, default 64
-        Image height and width.
-
-    Returns
-    -------
-    dict
-        Feature name -> ``{"dtype", "shape", "names"}`` as ``LeRobotDataset.create`` expects.
-    """
+def toy_features(image_size: int = 64, goal_camera: bool = False) -> dict[str, dict]:
+    """The LeRobot feature specification of the toy dataset (``goal_camera``: with the goal view), as
+    ``LeRobotDataset.create`` expects it: feature name -> ``{"dtype", "shape", "names"}``."""
     image = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
     state_names = ["x", "y", "ox", "oy", "gripper", "pad_0", "pad_1", "pad_2"]
     action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+    cameras = (IMAGE_KEY, WRIST_IMAGE_KEY, GOAL_IMAGE_KEY) if goal_camera else (IMAGE_KEY, WRIST_IMAGE_KEY)
     return {
-        IMAGE_KEY: dict(image),
-        WRIST_IMAGE_KEY: dict(image),
+        **{key: dict(image) for key in cameras},
         "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": state_names},
         "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": action_names},
     }
@@ -435,6 +447,7 @@ def make_toy_dataset(
     fps: int = 10,
     repo_id: str = "cachekit/toy",
     max_steps: int = 60,
+    goal_camera: bool = False,
 ) -> Path:
     """Record the scripted expert as a LeRobot v3.0 dataset with lerobot's own writer.
 
@@ -465,6 +478,8 @@ def make_toy_dataset(
         Repository id written into the metadata (nothing is uploaded).
     max_steps : int, default 60
         Maximum frames per episode.
+    goal_camera : bool, default False
+        Also record ``observation.images.goal_image`` (the CogACT toy teacher's view, see :class:`ToyEnv`).
 
     Returns
     -------
@@ -493,7 +508,7 @@ def make_toy_dataset(
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=int(fps),
-            features=toy_features(image_size),
+            features=toy_features(image_size, goal_camera),
             root=out,
             robot_type="cachekit_toy_2d",
             use_videos=True,
@@ -509,10 +524,12 @@ def make_toy_dataset(
                     episode_seed(seed, k), k % len(TASKS), image_size=image_size, max_steps=max_steps
                 )
                 for t in range(len(ep["state"])):
+                    goal = {GOAL_IMAGE_KEY: ep["goal_image"][t]} if goal_camera else {}
                     dataset.add_frame(
                         {
                             IMAGE_KEY: ep["image"][t],
                             WRIST_IMAGE_KEY: ep["wrist_image"][t],
+                            **goal,
                             "observation.state": ep["state"][t],
                             "action": ep["action"][t],
                             "task": ep["task"],

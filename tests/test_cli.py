@@ -102,12 +102,17 @@ def test_every_command_with_a_result_has_json() -> None:
 def test_json_of_toy_dataset_init_teacher(tmp_path: Path) -> None:
     out = json.loads(
         run_cli(
-            "toy-dataset", str(tmp_path / "toy"), "--episodes", "1", "--seed", "3", "--image-size", "32", "--json"
+            "toy-dataset", str(tmp_path / "toy"), "--episodes", "1", "--seed", "3", "--image-size", "32", "--json",
+            "--goal-camera",
         ).stdout
     )
-    want = {"root": str(tmp_path / "toy"), "episodes": 1, "seed": 3, "image_size": 32, "fps": 10, "max_steps": 60}
+    want = {"root": str(tmp_path / "toy"), "episodes": 1, "seed": 3, "image_size": 32, "fps": 10, "max_steps": 60,
+            "goal_camera": True}
     assert out == want
-    assert (tmp_path / "toy" / "meta" / "info.json").is_file()
+    info = json.loads((tmp_path / "toy" / "meta" / "info.json").read_text())
+    assert {k for k in info["features"] if k.startswith("observation.images.")} == {
+        "observation.images.image", "observation.images.wrist_image", "observation.images.goal_image"
+    }
     res = json.loads(run_cli("init-teacher", "tiny-oft", str(tmp_path / "t"), "--json").stdout)
     from cachekit.teachers import load_teacher
 

@@ -202,6 +202,10 @@ def test_unnormalize_inverts_the_targets(oft_model, toy_root):
         "state": np.zeros(8, np.float32),
     }
     row = observation_row(obs, "move to the red target", 0, 8, 0)
+    goal = np.full((64, 64, 3), 7, np.uint8)  # --map primary=goal_image: that view becomes the primary camera
+    mapped = observation_row({**obs, "goal_image": goal}, "move to the red target", 0, 8, 0, {"primary": "goal_image"})
+    assert mapped.images["primary"] is goal and set(mapped.images) == {"primary"}
+    assert set(row.images) == {"primary", "wrist"} and row.images["primary"] is obs["image"]
     row = type(row)(**{**row.__dict__, "actions": raw})
     back = unnormalize(t, t.prepare(row)["targets/actions"])
     lo, hi = np.asarray(t.normalizer.q01), np.asarray(t.normalizer.q99)
@@ -333,6 +337,9 @@ def test_rollout_errors(oft_model, tmp_path):
         (["--model", str(model), "--stats", str(cache), "--execute", "9"], "--execute must be in [1, 8]"),
         (["--model", "expert", "--env", "mars"], "unknown world"),
         (["--model", "expert", "--env", "libero_10"], "LIBERO rollouts need hf-libero"),
+        (["--model", "expert", "--map", "left=image"], "--map expects ROLE=KEY with ROLE one of ['primary', 'wrist']"),
+        (["--model", "expert", "--map", "primary"], "got 'primary'"),
+        (["--model", str(model), "--stats", str(cache), "--map", "primary=goal"], "needs the 'primary' camera"),
     ]
     for args, msg in cases:
         proc = run_cli("rollout", *args, "--out", out, "--quiet", check=2)
@@ -433,8 +440,9 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path, family):
     files and table agree, reruns reuse."""
     from cachekit.paper import PaperOptions, run_paper
 
-    opts = dict(episodes=2, heldout_episodes=1, teacher_steps=2, batch_size=4, ratios=(0.5,), criteria=("magnitude",),
-                recovery_steps=1, rollout_episodes=2, variants=2, progress=False, family=family)
+    opts = dict(episodes=2, heldout_episodes=1, teacher_steps=2, vlm_steps=2, batch_size=4, ratios=(0.5,),
+                criteria=("magnitude",), recovery_steps=1, rollout_episodes=2, variants=2, progress=False,
+                family=family)
     lines: list[str] = []
     res = run_paper(PaperOptions(out=str(tmp_path / "demo"), **opts), log=lines.append)
     out = tmp_path / "demo"
@@ -455,16 +463,25 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path, family):
         rate("magnitude-50-sft-s0"),
         rate("magnitude-50-sft+kd-s0"),
     )
-    assert json.loads((out / "runs" / "teacher" / "final" / "config.json").read_text())["cachekit_family"] == family
+    trained = out / ("runs/teacher/final" if family == "oft" else "teachers/trained")
+    assert json.loads((trained / "config.json").read_text())["cachekit_family"] == family
     import torch
 
     from cachekit.teachers import load_teacher
 
-    # the teacher learns its head from the random init too (CogACT's DiT as well, whatever recovery's default)
-    before = load_teacher(str(out / "teachers" / "init")).model.state_dict()
-    after = load_teacher(str(out / "runs" / "teacher" / "final")).model.state_dict()
+    # the teacher learns its head from the random init (OFT: with everything else by SFT; CogACT: the VLM
+    # is pre-trained first, teachers/vlm, then the DiT alone is trained on the cached cognition features)
+    weights = lambda d: load_teacher(str(out / d)).model.state_dict()  # noqa: E731
+    before, after = weights("teachers/init"), weights(trained.relative_to(out))
     head = [k for k in before if k.startswith("action_head." if family == "oft" else "action_model.")]
     assert head and all(not torch.equal(before[k], after[k]) for k in head if k.endswith(".weight"))
+    if family == "cogact":
+        vlm = weights("teachers/vlm")
+        body = [k for k in before if k.startswith("language_model.") and k.endswith(".weight")]
+        assert body and all(not torch.equal(before[k], vlm[k]) and torch.equal(vlm[k], after[k]) for k in body)
+        assert all(torch.equal(before[k], vlm[k]) for k in head)  # stage 1 leaves the DiT alone
+        manifest = json.loads((out / "caches" / "teacher.zarr" / "zarr.json").read_text())
+        assert "observation.images.goal_image" in json.dumps(manifest)  # the goal view is the primary camera
     md = (out / "results.md").read_text()
     assert "| magnitude | 50% |" in md and md.startswith("Closed-loop success on 2 x 2")
     assert (out / "success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

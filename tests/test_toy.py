@@ -332,6 +332,45 @@ def test_wrist_view_is_a_3x_zoom():
     assert tuple(wrist[row, col]) != toy.COLORS["red"]
 
 
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_goal_view_shows_only_the_named_target_where_the_lens_puts_it(seed):
+    """The goal view (the CogACT toy teacher's camera): centred on the end effector (a ring), only the
+    named target drawn, at the pixel offset u with goal_lens(u) = target - position (per axis)."""
+    from cachekit.toy_cogact import goal_pixel_offset
+
+    env = toy.ToyEnv(SIZE)
+    env.reset(seed, task_index=seed % 4)
+    env.position = env.target + np.array([-0.3, 0.2])  # the target 0.3 right of and 0.2 below the end effector
+    goal = env.observation()["goal_image"]
+    u = goal_pixel_offset(np.array([0.3, -0.2]))
+    np.testing.assert_allclose(toy.goal_lens(u), [0.3, -0.2], atol=1e-12)  # the lens's inverse, independently
+    # by hand: 0.7 u + 1.3 u^3 = 0.3 at u = 0.34937... (0.24456 + 0.05544); pixel (x, y) = (u, -v) in [-1, 1]
+    assert 0.3493 < u[0] < 0.3494 and abs(0.7 * 0.34937 + 1.3 * 0.34937**3 - 0.3) < 1e-4
+    col, row = int((u[0] + 1) / 2 * SIZE), int((1 - u[1]) / 2 * SIZE)
+    named = toy.COLORS[toy.COLOR_NAMES[env.task_index]]
+    assert tuple(goal[row, col]) == named
+    colours = {tuple(c) for c in goal.reshape(-1, 3)}
+    others = {toy.COLORS[n] for n in toy.COLOR_NAMES} - {named}
+    assert not colours & others and named in colours  # the other three targets are not drawn
+    c = SIZE // 2  # the end effector is a ring at the centre: grey (open) around, background inside
+    assert tuple(goal[c, c]) != (150, 150, 150) and (150, 150, 150) in colours
+    env.gripper = 1.0
+    assert (255, 255, 255) in {tuple(x) for x in env.observation()["goal_image"].reshape(-1, 3)}
+    assert np.array_equal(goal_pixel_offset(np.array([9.0, -9.0])), [1.5, -1.5])  # out of view: clipped
+
+
+def test_goal_camera_is_recorded_only_when_asked(tmp_path):
+    plain = toy.toy_features(32)
+    assert toy.GOAL_IMAGE_KEY not in plain and toy.toy_features(32, goal_camera=True).keys() - plain.keys() == {
+        toy.GOAL_IMAGE_KEY
+    }
+    root = toy.make_toy_dataset(tmp_path / "g", episodes=1, seed=0, image_size=32, max_steps=6, goal_camera=True)
+    item = toy.load_toy_dataset(root, return_uint8=True)[2]
+    ep = toy.rollout_episode(toy.episode_seed(0, 0), 0, image_size=32, max_steps=6)
+    decoded = item[toy.GOAL_IMAGE_KEY].permute(1, 2, 0).numpy().astype(np.int16)
+    assert float(np.abs(decoded - ep["goal_image"][2].astype(np.int16)).mean()) < MEAN_ABS_DIFF_FRAME
+
+
 def test_step_semantics():
     env = toy.ToyEnv(SIZE)
     obs = env.reset(11, 2)

@@ -36,6 +36,7 @@ import numpy as np
 from ..errors import ConfigError, TeacherError
 
 __all__ = [
+    "DEFAULT_CAMERAS",
     "EXPERT",
     "ExpertPolicy",
     "ModelPolicy",
@@ -43,6 +44,7 @@ __all__ = [
     "load_policy",
     "load_statistics",
     "observation_row",
+    "parse_cameras",
     "query_batch",
     "unnormalize",
 ]
@@ -79,13 +81,32 @@ class ExpertPolicy:
         return expert_action(env)
 
 
-def observation_row(observation: dict[str, np.ndarray], task: str, task_index: int, horizon: int, step: int):
-    """A live observation as the :class:`SourceRow` a dataset frame would give (zero action targets)."""
+#: Camera role -> observation key a policy reads by default (the toy world's and the LIBERO wrapper's names).
+DEFAULT_CAMERAS = {"primary": "image", "wrist": "wrist_image"}
+
+
+def parse_cameras(items: list[str]) -> dict[str, str]:
+    """``rollout --map`` values (``["primary=goal_image"]``) as ``{role: observation key}``; ConfigError names a
+    bad one."""
+    out: dict[str, str] = {}
+    for item in items:
+        role, sep, key = item.partition("=")
+        if not sep or not key or role not in DEFAULT_CAMERAS:
+            raise ConfigError(f"--map expects ROLE=KEY with ROLE one of {sorted(DEFAULT_CAMERAS)}, got {item!r}")
+        out[role] = key
+    return out
+
+
+def observation_row(observation: dict[str, np.ndarray], task: str, task_index: int, horizon: int, step: int,
+                    cameras: dict[str, str] | None = None):
+    """A live observation as the :class:`SourceRow` a dataset frame would give (zero action targets).
+
+    ``cameras`` maps roles to observation keys (default :data:`DEFAULT_CAMERAS`; a role whose key the
+    observation lacks is left out, and ``prepare`` names it if the model needs it).
+    """
     from ..teachers import SourceRow
 
-    images = {"primary": observation["image"]}
-    if "wrist_image" in observation:
-        images["wrist"] = observation["wrist_image"]
+    images = {role: observation[key] for role, key in (cameras or DEFAULT_CAMERAS).items() if key in observation}
     return SourceRow(images=images, state=np.asarray(observation["state"], np.float32),
                      actions=np.zeros((horizon, 7), np.float32), action_is_pad=np.zeros(horizon, bool), task=task,
                      episode_index=0, frame_index=int(step), index=0, task_index=int(task_index))
@@ -120,6 +141,8 @@ class ModelPolicy:
     teacher: Any
     name: str
     execute: int
+    #: camera role -> observation key (``rollout --map``); default :data:`DEFAULT_CAMERAS`
+    cameras: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CAMERAS))
     _queue: deque = field(default_factory=deque, repr=False)
 
     def reset(self) -> None:
@@ -130,7 +153,7 @@ class ModelPolicy:
         """One policy query: the (H, 7) action chunk in the dataset's action space."""
         t = self.teacher
         H = t.config.action_horizon
-        batch = query_batch(t, [observation_row(observation, task, task_index, H, step)])
+        batch = query_batch(t, [observation_row(observation, task, task_index, H, step, self.cameras)])
         return unnormalize(t, t.forward(batch)["teacher/actions"][0].numpy())
 
     def act(self, env: Any, observation: dict[str, np.ndarray], step: int) -> np.ndarray:
@@ -218,11 +241,13 @@ def load_policy(
     execute: int | None = None,
     device: str | None = None,
     storage_options: dict[str, Any] | None = None,
+    cameras: dict[str, str] | None = None,
 ) -> Policy:
     """``expert`` or a model directory (any checkpoint ``load_teacher`` accepts) as a deployable :class:`Policy`.
 
     ``execute``: steps of each chunk run open loop before the next query (default: the whole chunk);
-    ``storage_options`` open a ``stats`` cache given by URL (see :func:`load_statistics`).
+    ``storage_options`` open a ``stats`` cache given by URL (see :func:`load_statistics`); ``cameras``
+    overrides :data:`DEFAULT_CAMERAS` per role (``{"primary": "goal_image"}``: the toy CogACT teacher's view).
     """
     if model == EXPERT:
         return ExpertPolicy()
@@ -239,4 +264,4 @@ def load_policy(
     steps = H if execute is None else int(execute)
     if not 1 <= steps <= H:
         raise ConfigError(f"--execute must be in [1, {H}] (the model's chunk length), got {execute}")
-    return ModelPolicy(teacher=teacher, name=str(model), execute=steps)
+    return ModelPolicy(teacher=teacher, name=str(model), execute=steps, cameras={**DEFAULT_CAMERAS, **(cameras or {})})
