@@ -57,6 +57,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
         episodes=a.episodes,
         teacher_steps=a.teacher_steps,
         vlm_steps=a.vlm_steps,
+        dit_steps=a.dit_steps,
         ratios=tuple(parse_ratios(a.ratios)),
         criteria=tuple(c.strip() for c in a.criteria.split(",") if c.strip()),
         recovery_seeds=tuple(int(k) for k in a.recovery_seeds.split(",")),
@@ -464,16 +465,22 @@ def add_model_commands(sub: Any) -> None:
     m.add_argument(
         "--teacher-steps",
         type=int,
-        default=2000,
-        help="steps (batch 8) training the toy teacher from its random init (default 2000; OFT: SFT of the whole "
-        "model; CogACT: its DiT on the cached cognition features, after --vlm-steps)",
+        help="SFT steps (batch 8, full fine-tuning) of the toy teacher (default: OFT 2000, from its random init; "
+        "CogACT 500, the joint stage at a low rate after --vlm-steps and --dit-steps)",
     )
     m.add_argument(
         "--vlm-steps",
         type=int,
-        default=3000,
+        default=6000,
         help="CogACT only: steps (batch 16) pre-training the toy VLM on rendered scenes before its DiT is trained "
-        "(default 3000; cachekit.toy_cogact)",
+        "(default 6000; cachekit.toy_cogact)",
+    )
+    m.add_argument(
+        "--dit-steps",
+        type=int,
+        default=2000,
+        help="CogACT only: steps (batch 8, 8 diffusion draws per row) training the DiT on the pre-trained VLM's "
+        "cached cognition features (default 2000)",
     )
     m.add_argument(
         "--ratios", default="0.3,0.6,0.9", help="nominal pruning ratios (default 0.3,0.6,0.9: mild to collapse)"

@@ -7,9 +7,9 @@ one output directory::
     teachers/init            the toy-oft (or toy-cogact) preset, seeded random weights
     teachers/vlm             (CogACT) the preset's VLM pre-trained on rendered scenes (cachekit.toy_cogact)
     caches/init.zarr         its cache of the training episodes: inputs and targets (states unused)
-    runs/teacher/            (OFT) the teacher trained by recovery's SFT, full fine-tuning, from that cache
-    teachers/trained         (CogACT) the VLM with its DiT trained on that cache's cognition features
-                             the trained teacher (OFT: runs/teacher/final) is the teacher of everything below
+    teachers/dit, caches/dit.zarr  (CogACT) the VLM with its DiT trained on init.zarr's cognition features; its cache
+    runs/teacher/            the teacher trained by recovery's SFT, full fine-tuning, from that cache (init.zarr;
+                             CogACT: dit.zarr, at a low rate); runs/teacher/final is the teacher of everything below
     caches/teacher.zarr      the trained teacher's cache (verified, then recomputed bitwise)
     caches/heldout.zarr      its cache of the held-out episodes (offline evaluation)
     students/C-R             pruned at nominal ratio R by criterion C (action-taylor, magnitude)
@@ -31,7 +31,8 @@ building; the world, the expert and the task are untouched.
 
 The CogACT family (``--family cogact``) reads no proprio, so its toy teacher sees the toy world's
 goal view (``observation.images.goal_image``, built and rolled out as its primary camera) and is made
-as upstream's is, at toy scale: a VLM pre-trained first, then the DiT (:mod:`cachekit.toy_cogact`).
+as upstream's is, at toy scale: a VLM pre-trained first, then the DiT on the frozen VLM's cached
+features, then both jointly at a low rate (:mod:`cachekit.toy_cogact`).
 
 Determinism: everything derives from ``seed``; the CPU runs one intra-op thread (as builds do), so
 a rerun gives identical caches, students, outcomes and tables (wall times aside).
@@ -49,7 +50,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from .options import Options
 
@@ -70,10 +71,15 @@ class PaperOptions(Options):
     seed: int = 0
     episodes: int = Field(48, ge=1)  #: training episodes of the toy dataset
     heldout_episodes: int = Field(8, ge=1)  #: held-out episodes (offline evaluation)
-    teacher_steps: int = Field(2000, ge=1)  #: steps training the toy teacher (OFT: SFT of all; CogACT: its DiT)
-    teacher_lr: float = 1e-3
-    #: CogACT: pre-training steps of the toy VLM on rendered scenes before the DiT is trained (cachekit.toy_cogact)
-    vlm_steps: int = Field(3000, ge=1)
+    #: SFT steps of the whole teacher, full fine-tuning (None: the family's; OFT: 2000, from the random init;
+    #: CogACT: 500, the joint stage after its VLM pre-training and DiT training)
+    teacher_steps: int | None = Field(None, ge=1)
+    #: that SFT's rate (None: the family's; OFT 1e-3; CogACT 3e-5, low as upstream's joint rate of 2e-5)
+    teacher_lr: float | None = Field(None, gt=0)
+    #: CogACT: pre-training steps of the toy VLM on rendered scenes (cachekit.toy_cogact.pretrain_vlm)
+    vlm_steps: int = Field(6000, ge=1)
+    #: CogACT: steps training the DiT on the VLM's cached cognition features (cachekit.toy_cogact.train_action_head)
+    dit_steps: int = Field(2000, ge=1)
     batch_size: int = Field(8, ge=1)
     ratios: tuple[float, ...] = Field((0.3, 0.6, 0.9), min_length=1)
     criteria: tuple[str, ...] = Field(("action-taylor", "magnitude"), min_length=1)
@@ -89,6 +95,14 @@ class PaperOptions(Options):
     verify: bool = True  #: verify + recompute the teacher cache bitwise (the original demo's check)
     #: processes for the recovery runs, evaluations and rollouts (2: this machine's cores; 1: in this process)
     workers: int = Field(2, ge=1)
+
+    @model_validator(mode="after")
+    def _family_defaults(self) -> PaperOptions:
+        if self.teacher_steps is None:
+            self.teacher_steps = {"oft": 2000, "cogact": 500}[self.family]
+        if self.teacher_lr is None:
+            self.teacher_lr = {"oft": 1e-3, "cogact": 3e-5}[self.family]
+        return self
 
     @field_validator("ratios")
     @classmethod
@@ -208,22 +222,26 @@ def _recover(
 
 
 def _cogact_teacher(data: Path, init: Path, out: Path, o: PaperOptions) -> Path:
-    """The CogACT toy teacher (:mod:`cachekit.toy_cogact`): the preset's VLM pre-trained on rendered scenes
-    (``teachers/vlm``), its cache, then the DiT trained from the cached cognition features (``teachers/trained``)."""
+    """The CogACT toy teacher in three stages (:mod:`cachekit.toy_cogact`): the preset's VLM pre-trained on
+    rendered scenes (``teachers/vlm``); the DiT trained on its cache's cognition features (``teachers/dit``);
+    then the whole model jointly by recovery's SFT at a low rate from the DiT's cache (``runs/teacher``)."""
     from .teachers import load_teacher, save_teacher
     from .toy_cogact import pretrain_vlm, train_action_head
 
-    vlm, trained = out / "teachers" / "vlm", out / "teachers" / "trained"
+    vlm, dit, cameras = out / "teachers" / "vlm", out / "teachers" / "dit", _BUILD_CAMERAS["cogact"]
     if not (vlm / "config.json").exists():
         t = cast("PrismaticTeacher", load_teacher(str(init)))
         pretrain_vlm(t, steps=o.vlm_steps, seed=o.seed)
         save_teacher(t, vlm, overwrite=True)
-    if not (trained / "config.json").exists():
-        cache = _build(data, vlm, out / "caches" / "init.zarr", o.batch_size, _BUILD_CAMERAS["cogact"])
+    if not (dit / "config.json").exists():
+        cache = _build(data, vlm, out / "caches" / "init.zarr", o.batch_size, cameras)
         t = cast("PrismaticTeacher", load_teacher(str(vlm)))
-        train_action_head(t, str(cache), steps=o.teacher_steps, lr=o.teacher_lr, batch_size=o.batch_size, seed=o.seed)
-        save_teacher(t, trained, overwrite=True)
-    return trained
+        train_action_head(t, str(cache), steps=o.dit_steps, batch_size=o.batch_size, seed=o.seed)
+        save_teacher(t, dit, overwrite=True)
+    dit_cache = _build(data, dit, out / "caches" / "dit.zarr", o.batch_size, cameras)
+    return _recover(dit_cache, dit, "sft", out / "runs" / "teacher", steps=cast(int, o.teacher_steps),
+                    lr=cast(float, o.teacher_lr), batch_size=o.batch_size, seed=o.seed, full=True,
+                    progress=o.progress, head="train")
 
 
 def _map(pool: Any, jobs: dict[Any, Callable[[], Any]]) -> dict[Any, Any]:
@@ -302,7 +320,7 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
     with stage("toy datasets (lerobot writer), pooled q01/q99"):
         data = _dataset(out / "dataset", o.episodes, o.seed, bool(cameras))
         held = _dataset(out / "heldout", o.heldout_episodes, o.seed + 1, bool(cameras))
-    how = ("VLM pre-trained on rendered scenes -> cache -> DiT from the cached cognition features"
+    how = ("VLM pre-trained on rendered scenes -> DiT from its cached cognition features -> joint SFT, low rate"
            if o.family == "cogact" else "cache of inputs and targets -> SFT, full fine-tuning")
     with stage(f"teacher: {preset} preset -> {how}"):
         init = out / "teachers" / "init"
@@ -313,9 +331,9 @@ def run_paper(o: PaperOptions, log: Callable[[str], None] = print) -> dict[str, 
         else:
             init_cache = _build(data, init, out / "caches" / "init.zarr", o.batch_size)
             # the head trains too: a teacher learns from its random init
-            trained = _recover(init_cache, init, "sft", out / "runs" / "teacher", steps=o.teacher_steps,
-                               lr=o.teacher_lr, batch_size=o.batch_size, seed=o.seed, full=True, progress=o.progress,
-                               head="train")
+            trained = _recover(init_cache, init, "sft", out / "runs" / "teacher", steps=cast(int, o.teacher_steps),
+                               lr=cast(float, o.teacher_lr), batch_size=o.batch_size, seed=o.seed, full=True,
+                               progress=o.progress, head="train")
     with stage("teacher cache: build, verify, recompute bitwise"):
         cache = _build(data, trained, out / "caches" / "teacher.zarr", o.batch_size, cameras)
         heldout = _build(held, trained, out / "caches" / "heldout.zarr", o.batch_size, cameras)
@@ -448,8 +466,8 @@ def _stars(p: float) -> str:
 def format_table(results: dict[str, Any]) -> str:
     """The paper's grid as Markdown (closed-loop success, %; held-out hidden-state MSE to the teacher)."""
     o = results["options"]
-    how = (f"VLM pre-trained {o.get('vlm_steps')} steps, DiT {o['teacher_steps']} steps on its cache"
-           if o["family"] == "cogact" else f"{o['teacher_steps']} SFT steps")
+    how = (f"VLM pre-trained {o.get('vlm_steps')} steps, DiT {o.get('dit_steps')} on its cache, "
+           f"{o['teacher_steps']} joint SFT steps" if o["family"] == "cogact" else f"{o['teacher_steps']} SFT steps")
     lines = [
         f"Closed-loop success on {o['rollout_episodes']} x {o['variants']} paired toy episodes: scripted expert "
         f"{100 * results['expert_success']:.0f}%, teacher {100 * results['teacher_success']:.0f}% "

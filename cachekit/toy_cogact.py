@@ -26,7 +26,8 @@ upstream's, at toy scale:
    std of ~1.3, which over the toy's 64 dimensions takes std 0.02·sqrt(4096/64) = 0.16. Training
    from the cached features is what cachekit is for, and it needs no backbone forward pass: 4,000
    steps take seconds. (Training the backbone jointly at the demo's rate undoes stage 1 within a few
-   hundred steps; upstream fine-tunes the VLM at 2e-5.)
+   hundred steps; upstream trains VLM and DiT jointly at 2e-5.) The demo then fine-tunes both jointly
+   at such a low rate (3e-5, recovery's SFT with full fine-tuning: ``cachekit.paper``).
 
 Both are deterministic for a seed on the CPU.
 """
@@ -90,7 +91,7 @@ def scene_batch(
 def pretrain_vlm(
     teacher: Any,
     *,
-    steps: int = 3000,
+    steps: int = 6000,
     batch_size: int = 16,
     lr: float = 3e-4,
     seed: int = 0,

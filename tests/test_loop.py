@@ -463,23 +463,26 @@ def test_demo_pipeline_end_to_end_at_minimal_size(tmp_path, family):
         rate("magnitude-50-sft-s0"),
         rate("magnitude-50-sft+kd-s0"),
     )
-    trained = out / ("runs/teacher/final" if family == "oft" else "teachers/trained")
+    trained = out / "runs" / "teacher" / "final"
     assert json.loads((trained / "config.json").read_text())["cachekit_family"] == family
     import torch
 
     from cachekit.teachers import load_teacher
 
-    # the teacher learns its head from the random init (OFT: with everything else by SFT; CogACT: the VLM
-    # is pre-trained first, teachers/vlm, then the DiT alone is trained on the cached cognition features)
+    # the teacher learns its head from the random init (OFT: with everything else by SFT; CogACT: the VLM is
+    # pre-trained first, teachers/vlm, then the DiT alone on its cached cognition features, teachers/dit, then
+    # both by SFT from the DiT's cache)
     weights = lambda d: load_teacher(str(out / d)).model.state_dict()  # noqa: E731
-    before, after = weights("teachers/init"), weights(trained.relative_to(out))
+    before, after = weights("teachers/init"), weights("runs/teacher/final")
     head = [k for k in before if k.startswith("action_head." if family == "oft" else "action_model.")]
     assert head and all(not torch.equal(before[k], after[k]) for k in head if k.endswith(".weight"))
     if family == "cogact":
-        vlm = weights("teachers/vlm")
-        body = [k for k in before if k.startswith("language_model.") and k.endswith(".weight")]
-        assert body and all(not torch.equal(before[k], vlm[k]) and torch.equal(vlm[k], after[k]) for k in body)
-        assert all(torch.equal(before[k], vlm[k]) for k in head)  # stage 1 leaves the DiT alone
+        vlm, dit = weights("teachers/vlm"), weights("teachers/dit")
+        body = [k for k in before if k.startswith("language_model.model.layers.") and k.endswith(".weight")]
+        assert body and all(not torch.equal(before[k], vlm[k]) and torch.equal(vlm[k], dit[k]) for k in body)
+        assert all(torch.equal(before[k], vlm[k]) and not torch.equal(vlm[k], dit[k])
+                   for k in head if k.endswith(".weight"))  # stage 1 leaves the DiT alone, stage 2 trains it alone
+        assert all(not torch.equal(dit[k], after[k]) for k in body)  # stage 3 trains the backbone too
         manifest = json.loads((out / "caches" / "teacher.zarr" / "zarr.json").read_text())
         assert "observation.images.goal_image" in json.dumps(manifest)  # the goal view is the primary camera
     md = (out / "results.md").read_text()
