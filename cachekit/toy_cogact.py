@@ -5,8 +5,8 @@ Upstream CogACT starts from a pre-trained VLM whose cognition feature (the last-
 initialised toy backbone has no such feature, and the DiT's noise-prediction loss does not create
 one: trained jointly from scratch on the toy dataset the cognition feature's dependence on the frame
 *collapses* (to ~0.1 % of its norm) and the policy succeeds in 0 of 24 episodes (docs/performance.md,
-"The paper in miniature"). The demo's CogACT teacher is therefore made in the same two stages as
-upstream's, at toy scale:
+"The CogACT toy teacher"). The demo's CogACT teacher is therefore made in upstream's order, at toy
+scale (these two stages, then a joint fine-tuning at a low rate in ``cachekit.paper``):
 
 1. :func:`pretrain_vlm` -- *VLM pre-training* on freshly rendered toy scenes (an unlimited stream, no
    dataset): from the goal view (:class:`cachekit.toy.ToyEnv`, ``goal_image``: centred on the end
@@ -24,10 +24,11 @@ upstream's, at toy scale:
    condition's projection into the DiT (``z_embedder``) is first re-drawn at upstream's per-dimension
    magnitude: upstream's std 0.02 over a 4,096-wide cognition feature gives each embedded dimension a
    std of ~1.3, which over the toy's 64 dimensions takes std 0.02·sqrt(4096/64) = 0.16. Training
-   from the cached features is what cachekit is for, and it needs no backbone forward pass: 4,000
-   steps take seconds. (Training the backbone jointly at the demo's rate undoes stage 1 within a few
-   hundred steps; upstream trains VLM and DiT jointly at 2e-5.) The demo then fine-tunes both jointly
-   at such a low rate (3e-5, recovery's SFT with full fine-tuning: ``cachekit.paper``).
+   from the cached features is what cachekit is for, and it needs no backbone forward pass (about
+   25 s per 1,000 steps here, the tiny DiT run 8 times per row). (Training the backbone jointly at
+   the demo's rate undoes stage 1 within a few hundred steps; upstream trains VLM and DiT jointly at
+   2e-5.) The demo then fine-tunes both jointly at such a low rate (3e-5, recovery's SFT with full
+   fine-tuning: ``cachekit.paper``).
 
 Both are deterministic for a seed on the CPU.
 """
