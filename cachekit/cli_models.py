@@ -75,10 +75,13 @@ def cmd_demo(a: argparse.Namespace) -> int:
 def cmd_rollout(a: argparse.Namespace) -> int:
     """Closed-loop episodes of one model from a seeded list of initial states; outcomes as CSV and JSON."""
     from .loop.policy import load_policy, parse_cameras
-    from .loop.rollout import rollout, write_outcomes
+    from .loop.rollout import build_cameras, rollout, write_outcomes
 
+    cameras = parse_cameras(a.map)  # checked first: a bad --map is refused before anything is opened
+    if a.model != "expert":
+        cameras = {**build_cameras(a.env, a.stats, storage_options(a)), **cameras}
     policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device, storage_options=storage_options(a),
-                         cameras=parse_cameras(a.map))
+                         cameras=cameras)
     rep = rollout(policy, env=a.env, episodes=a.episodes, variants=a.variants, seed=a.seed, max_steps=a.max_steps,
                   progress=not a.quiet)
     js, cs = write_outcomes(rep, a.out)
@@ -225,8 +228,9 @@ def _loop_parsers(sub: Any) -> None:
     r.add_argument("--device", help="torch device of the model (default: the current GPU, else the CPU)")
     r.add_argument(
         "--map", action="append", default=[], metavar="ROLE=KEY",
-        help="feed camera ROLE (primary, wrist) from observation KEY, as the model's build mapped it (default "
-        "primary=image, wrist=wrist_image; the toy CogACT teacher: primary=goal_image); repeatable",
+        help="feed camera ROLE (primary, wrist) from observation KEY (default primary=image, wrist=wrist_image; in "
+        "the toy world, the cameras the --stats cache's build mapped, e.g. primary=goal_image for the toy CogACT "
+        "teacher); repeatable",
     )
     add_storage_flags(r, "a --stats cache")
     r.add_argument(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -98,3 +100,40 @@ def test_train_action_head_from_a_cache(toy_root, tmp_path):
     changed = {k for k in w1 if not torch.equal(w1[k], before[k])}
     assert changed and all(k.startswith("action_model.") for k in changed)  # the backbone stays frozen
     assert np.mean(l1[-20:]) < 0.5 * np.mean(l1[:20])  # noise prediction improves from the random DiT
+
+
+def test_rollout_reads_the_camera_the_build_mapped(tmp_path, toy_root):
+    """A model built on the goal view is rolled out on it without --map: the --stats cache's key map says so
+    (toy world only); --map still overrides it, and other worlds keep the defaults."""
+    from cachekit.loop.rollout import build_cameras
+    from cachekit.toy import make_toy_dataset
+
+    from .conftest import run_cli
+
+    data = make_toy_dataset(tmp_path / "g", episodes=1, seed=0, max_steps=6, goal_camera=True)
+    cache = tmp_path / "c.zarr"
+    run_cli("build", "--dataset", str(data), "--teacher", "tiny-cogact", "--out", str(cache), "--map",
+            "primary=observation.images.goal_image", "--num-workers", "0", "--quiet")
+    assert build_cameras("toy", str(cache)) == {"primary": "goal_image"}
+    assert build_cameras("libero_10", str(cache)) == {} and build_cameras("toy", None) == {}
+    assert build_cameras("toy", str(data)) == {}  # a dataset root: no build, no key map
+    plain = tmp_path / "p.zarr"
+    run_cli("build", "--dataset", str(toy_root), "--teacher", "tiny-oft", "--out", str(plain), "--num-workers", "0",
+            "--quiet")
+    assert build_cameras("toy", str(plain)) == {"primary": "image", "wrist": "wrist_image"}
+    run_cli("init-teacher", "tiny-cogact", str(tmp_path / "m"))
+    args = ["rollout", "--model", str(tmp_path / "m"), "--stats", str(cache), "--episodes", "2", "--variants", "2",
+            "--max-steps", "6", "--quiet", "--json"]
+    runs = {}
+    for name, extra in (("auto", []), ("goal", ["--map", "primary=goal_image"]), ("agent", ["--map", "primary=image"])):
+        out = json.loads(run_cli(*args, *extra, "--out", str(tmp_path / name)).stdout)
+        runs[name] = [{k: v for k, v in o.items() if k != "wall_s"} for o in out["outcomes"]]
+    assert runs["auto"] == runs["goal"] and len(runs["auto"]) == 4
+    from cachekit.loop.policy import load_policy
+    from cachekit.toy import ToyEnv
+
+    env = ToyEnv()
+    obs = env.reset(3, 1)
+    goal = load_policy(str(tmp_path / "m"), stats=str(cache), cameras={"primary": "goal_image"})
+    agent = load_policy(str(tmp_path / "m"), stats=str(cache))
+    assert not np.array_equal(goal.chunk(obs, env.task, 1, 0), agent.chunk(obs, env.task, 1, 0))  # it is another view

@@ -34,6 +34,7 @@ __all__ = [
     "ENVS",
     "Outcome",
     "RolloutReport",
+    "build_cameras",
     "initial_state_seed",
     "make_env",
     "read_outcomes",
@@ -126,6 +127,25 @@ class ToyWorld:
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """One step: (observation, success)."""
         return self.env.step(action)
+
+
+def build_cameras(env: str, stats: str | None, storage_options: dict[str, Any] | None = None) -> dict[str, str]:
+    """Camera role -> observation key that a model built from the cache ``stats`` reads in ``env``.
+
+    For the toy world, the roles its build mapped to a toy camera (``observation.images.goal_image`` ->
+    ``goal_image``: a CogACT toy teacher sees its goal view without ``--map``); {} for other worlds
+    (LIBERO ports name their cameras differently from the live observation), for a dataset root or
+    without ``stats``. ``rollout --map`` overrides it role by role.
+    """
+    if env != "toy" or stats is None or (Path(stats) / "meta" / "info.json").is_file():
+        return {}
+    from ..reader import CacheReader
+    from ..toy import GOAL_IMAGE_KEY, IMAGE_KEY, WRIST_IMAGE_KEY
+
+    key_map = CacheReader(stats, storage_options=storage_options).manifest.provenance.dataset.key_map
+    toy_keys = (IMAGE_KEY, WRIST_IMAGE_KEY, GOAL_IMAGE_KEY)
+    return {role: key.removeprefix("observation.images.") for role, key in key_map.items()
+            if role in ("primary", "wrist") and key in toy_keys}
 
 
 def make_env(name: str, *, image_size: int = 64) -> Any:
