@@ -74,11 +74,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 def cmd_rollout(a: argparse.Namespace) -> int:
     """Closed-loop episodes of one model from a seeded list of initial states; outcomes as CSV and JSON."""
-    from .loop.policy import load_policy, parse_cameras
+    from .loop.policy import EXPERT, load_policy, parse_cameras
     from .loop.rollout import build_cameras, rollout, write_outcomes
 
     cameras = parse_cameras(a.map)  # checked first: a bad --map is refused before anything is opened
-    if a.model != "expert":
+    if a.model != EXPERT:
         cameras = {**build_cameras(a.env, a.stats, storage_options(a)), **cameras}
     policy = load_policy(a.model, stats=a.stats, execute=a.execute, device=a.device, storage_options=storage_options(a),
                          cameras=cameras)

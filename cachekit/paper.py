@@ -281,11 +281,11 @@ def _evaluate(heldout: Path, model: Path) -> dict[str, Any]:
 
 def _rollout(model: str, cache: Path, out: Path, o: PaperOptions) -> Any:
     from .loop.policy import load_policy
-    from .loop.rollout import read_outcomes, rollout, write_outcomes
+    from .loop.rollout import build_cameras, read_outcomes, rollout, write_outcomes
 
     if (out.with_suffix(".json")).exists():
         return read_outcomes(out.with_suffix(".json"))
-    cameras = {role: key.removeprefix("observation.images.") for role, key in _BUILD_CAMERAS[o.family].items()}
+    cameras = build_cameras("toy", str(cache))  # the cameras the cache's build mapped, as `cachekit rollout` does
     rep = rollout(load_policy(model, stats=str(cache), device="cpu", cameras=cameras), episodes=o.rollout_episodes,
                   variants=o.variants,
                   seed=o.seed + 1000, max_steps=o.max_steps, progress=o.progress)
