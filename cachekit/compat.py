@@ -375,7 +375,8 @@ def rebuild_rotary(model: nn.Module, device: torch.device) -> None:
     for parent in list(model.modules()):
         for name, child in list(parent.named_children()):
             if isinstance(child, LlamaRotaryEmbedding):
-                rotary = LlamaRotaryEmbedding(child.config, device=device)
+                with device:  # not device=: transformers 5.17 deprecates the argument (gone in 5.18)
+                    rotary = LlamaRotaryEmbedding(child.config)
                 cfg = child.config
                 rope: dict[str, Any] = dict(cfg.rope_parameters or {})
                 if rope.get("rope_type") == "default" and device.type != "meta":

@@ -119,7 +119,9 @@ def recompute(location: str, teacher: str, *, shards: int | None = None, seed: i
             cached_out = reader.read_shard(s, targets)
             for b in range(0, stop - start, batch_size):
                 sl = slice(b, min(b + batch_size, stop - start))
-                out = model.forward({k: torch.from_numpy(np.ascontiguousarray(v[sl])) for k, v in cached_in.items()})
+                # C-contiguous and writable, copied only where not (a remote store's rows are read-only bytes)
+                batch = {k: torch.from_numpy(np.require(v[sl], requirements=("C", "W"))) for k, v in cached_in.items()}
+                out = model.forward(batch)
                 for n in targets:
                     got, want = to_numpy(out[n]), cached_out[n][sl]
                     if got.shape != want.shape or got.dtype != want.dtype:

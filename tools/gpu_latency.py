@@ -27,8 +27,8 @@ import torch
 
 def random_policy(config: Any, family: str, device: str) -> Any:
     """A teacher adapter of ``config`` with N(0, 0.02) weights made on ``device`` (no CPU copy of 7B weights)."""
+    from cachekit.compat import rebuild_rotary
     from cachekit.teachers import CogactTeacher, OftTeacher
-    from cachekit.teachers.prismatic import _rebuild_rotary
 
     cls = OftTeacher if family == "oft" else CogactTeacher
     teacher = cls(
@@ -46,7 +46,7 @@ def random_policy(config: Any, family: str, device: str) -> Any:
         for _name, b in model.named_buffers():
             if b.is_floating_point():
                 b.zero_()
-    _rebuild_rotary(model, torch.device(device))
+    rebuild_rotary(model, torch.device(device))
     teacher._model = teacher._cast(model).eval()
     return teacher
 
@@ -77,7 +77,7 @@ def main() -> int:
                                "torch": torch.__version__, "families": {}}
     for family in [f for f in a.families.split(",") if f]:
         base = configs[family]
-        rows = []
+        rows: list[dict[str, Any]] = []
         for ratio in [None, *(float(r) for r in a.ratios.split(",") if r)]:
             llm = base.llm if ratio is None else base.llm.model_copy(update={"layers": plan_width(base.llm, ratio)})
             cfg = type(base).model_validate({**base.model_dump(mode="json"), "llm": llm.model_dump(mode="json")})

@@ -60,8 +60,8 @@ class MemoryRows:
 def random_teacher(config: str, device: str, width: int | None = None):
     """A family preset's config (its backbone widened to ``width``, heads of 32, when given) with seeded
     N(0, 0.02) weights made directly on ``device`` (no CPU copy)."""
+    from cachekit.compat import rebuild_rotary
     from cachekit.teachers import load_teacher
-    from cachekit.teachers.prismatic import _rebuild_rotary
 
     t = load_teacher(config)
     if width:
@@ -88,7 +88,7 @@ def random_teacher(config: str, device: str, width: int | None = None):
                 p.normal_(0.0, 0.02, generator=g)
         for _name, b in model.named_buffers():
             b.zero_()
-    _rebuild_rotary(model, t.device)
+    rebuild_rotary(model, t.device)
     t._model = model.eval()
     return t
 
