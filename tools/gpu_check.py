@@ -51,7 +51,7 @@ one call of the device tool with ``carry: [".whl"]`` and ``timeout_s: 600``::
 On a GPU the defaults are sized for that one call: 44 toy episodes (~650 rows, which ``prune``
 draws its 512 calibration rows from), of which ``oft7b`` builds 0-23 (~370 rows, so that the ratio
 speaks of the steady state, not the workers' start); latency at the nominal ratios 0.5 and 0.9 with
-3 batches of 100 queries each. Steps not reached are listed as skipped: run them in a second call
+2 batches of 100 queries each. Steps not reached are listed as skipped: run them in a second call
 with ``--steps``, at once (the machine stays warm 30 s after a call; a fresh one costs minutes).
 """
 
@@ -104,10 +104,11 @@ def run(args: list[str], log: Path, deadline: Deadline = NO_DEADLINE) -> tuple[i
         # source tree in the current directory (whose cachekit.schemas lives elsewhere). A session of
         # its own, so that a stop takes its workers and torchrun's ranks with it.
         proc = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, cwd=log.parent, start_new_session=True)
+        stopped = False
         try:
             rc = proc.wait(timeout=left)
         except subprocess.TimeoutExpired:
-            deadline.hit = True
+            deadline.hit = stopped = True
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             rc = 124
@@ -115,7 +116,7 @@ def run(args: list[str], log: Path, deadline: Deadline = NO_DEADLINE) -> tuple[i
     with open(log) as f:
         f.seek(start)
         text = f.read()
-    if rc == 124 and deadline.hit:
+    if stopped:
         with open(log, "a") as f:
             f.write("(stopped: the --budget ran out)\n")
     return rc, time.perf_counter() - t0, text
@@ -389,8 +390,8 @@ def main() -> int:
                    help="step prune: calibration rows (default 512, the prune default, on a GPU; 16 on a CPU)")
     p.add_argument("--latency-ratios", default="0.5,0.9" if cuda else "0.5",
                    help="step latency: nominal ratios of the students (default 0.5,0.9 on a GPU, 0.5 on a CPU)")
-    p.add_argument("--latency-repeats", type=int, default=3,
-                   help="step latency: timed batches of 100 queries (default 3)")
+    p.add_argument("--latency-repeats", type=int, default=2,
+                   help="step latency: timed batches of 100 queries, the minimum reported (default 2)")
     a = p.parse_args()
     steps = [x for x in a.steps.split(",") if x]
     unknown = [x for x in steps if x not in STEPS]
