@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -63,12 +64,29 @@ def test_gpu_check_rehearses_every_gpu_step(tmp_path: Path) -> None:
 
 
 def test_gpu_check_stops_at_its_budget_and_keeps_a_summary(tmp_path: Path) -> None:
-    proc, s = _gpu_check(tmp_path, "--steps", "latency,recover", "--budget", "3", timeout=120)
+    proc, s = _gpu_check(tmp_path, "--steps", "oft7b,latency", "--budget", "3", timeout=120)
     assert proc.returncode == 1
-    assert s["ok"] is False and s["toy_dataset"]["exit"] == 124
+    assert s["ok"] is False and s["toy_dataset"]["exit"] == 124  # the toy dataset (oft7b needs it) was stopped
     spent = {"skipped": "the --budget ran out"}
-    assert s["steps"] == {"latency": spent, "recover": spent}
+    assert s["steps"] == {"oft7b": spent, "latency": spent}
     assert "(stopped: the --budget ran out)" in (tmp_path / "report" / "log.txt").read_text()
+    assert s["software"]["zarr"] and s["software"]["outside_declared_ranges"] == []
+
+
+def test_gpu_check_refuses_a_stale_install(tmp_path: Path) -> None:
+    """An installed cachekit (laid out as its wheel installs it) that differs from the tree: exit 2, naming the file."""
+    site = tmp_path / "site" / "cachekit"
+    ignore = shutil.ignore_patterns("__pycache__")
+    shutil.copytree(REPO / "cachekit", site, ignore=ignore)
+    shutil.copytree(REPO / "schemas", site / "schemas", ignore=ignore)
+    shutil.copytree(REPO / "server", site / "server", ignore=ignore)
+    with open(site / "toy.py", "a") as f:
+        f.write("# built before the last change\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "site"), "CUDA_VISIBLE_DEVICES": ""}
+    cmd = [sys.executable, str(TOOLS / "gpu_check.py"), "--out", str(tmp_path / "work"), "--steps", "latency"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "the installed cachekit is not this tree's (differs: toy.py)" in proc.stderr
 
 
 def test_gpu_check_refuses_an_unknown_step(tmp_path: Path) -> None:
@@ -85,17 +103,20 @@ def test_device_wheels_carries_what_the_image_lacks() -> None:
     # what the GPU check imports that the image has no copy of
     assert {"zarr", "numcodecs", "lerobot", "datasets", "av", "pydantic", "pydantic-core", "draccus"} <= set(why)
     # the image's own (the GPU's torch), and what the GPU check does not import (server, S3, tests)
-    assert not set(why) & {"torch", "torchvision", "triton", "numpy", "timm", "peft", "xxhash", "scipy",
+    assert not set(why) & {"torch", "torchvision", "triton", "numpy", "timm", "xxhash", "scipy",
                            "safetensors", "fastapi", "uvicorn", "s3fs", "botocore", "moto", "pytest", "ruff"}
     # in the image, but outside a declared range
     assert why["transformers"] == "the image's 5.17.0: <cachekit> wants <5.6,>=5.4"
     assert why["tokenizers"] == "the image's 0.23.2: transformers wants <=0.23.0,>=0.22.0"
+    assert why["fsspec"] == dw.CARRY_ALWAYS["fsspec"] and why["peft"] == dw.CARRY_ALWAYS["peft"]
 
 
 def test_device_wheels_decision_rules() -> None:
     dw = _module("device_wheels")
-    tree = {"a": {"<cachekit>": ">=1"}, "b": {"a": "<2"}, "c": {"a": ">=3"}, "numpy": {"a": "<2.3"}, "d": {"a": ""}}
-    image = frozenset({"b", "c", "numpy", "d"})
-    versions = {"b": "1.5", "c": "2.0", "numpy": "2.5.2"}
-    assert dw.needed(tree, image, versions) == {"a": "not in the image", "c": "the image's 2.0: a wants >=3"}
+    tree = {"a": {"<cachekit>": ">=1"}, "b": {"a": "<2"}, "c": {"a": ">=3"}, "numpy": {"a": "<2.3"}, "d": {"a": ""},
+            "peft": {"<cachekit>": ">=0.18"}}
+    image = frozenset({"b", "c", "numpy", "d", "peft"})
+    versions = {"b": "1.5", "c": "2.0", "numpy": "2.5.2", "peft": "0.18.0"}
+    assert dw.needed(tree, image, versions) == {
+        "a": "not in the image", "c": "the image's 2.0: a wants >=3", "peft": dw.CARRY_ALWAYS["peft"]}
     assert dw.canonical("Foo_Bar.baz") == "foo-bar-baz"

@@ -6,19 +6,20 @@ The GPU machine lent through the workplace's ``device`` tool reaches no package 
 or pydantic. This script resolves what ``tools/gpu_check.py`` imports (:data:`ROOTS`, with cachekit's
 declared ranges) through the metadata of the distributions installed here (extras and environment
 markers evaluated); keeps each one the image lacks or holds at a version outside a declared range
-(:data:`DEVICE_VERSIONS`); downloads each at its ``requirements.lock`` version into ``.whl/`` as a
-manylinux x86-64 wheel for CPython 3.12; and adds cachekit's own wheel, built from this working tree
-(so rerun it after a change). The device tool sends at most 64 MiB, working tree and carried paths
-together: the script fails when the wheels exceed ``--limit-mib``.
+(:data:`DEVICE_VERSIONS`), and :data:`CARRY_ALWAYS`; downloads each at its ``requirements.lock``
+version into ``.whl/`` as a manylinux x86-64 wheel for CPython 3.12; and adds cachekit's own wheel,
+built from this working tree (so rerun it after a change: gpu_check refuses a stale one). The device
+tool sends at most 64 MiB, working tree and carried paths together: the script fails when the
+wheels exceed ``--limit-mib``.
 
     ./dev run python tools/device_wheels.py --list      # what it would fetch and why (no download)
-    ./dev run python tools/device_wheels.py             # .whl/ (gitignored), ~60 MiB
+    ./dev run python tools/device_wheels.py             # .whl/ (gitignored), ~61 MiB
 
 Then, in one call of the device tool, with ``carry: [".whl"]`` (tools/gpu_check.py's docstring)::
 
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl \\
       && export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 \\
-      && python3 tools/gpu_check.py --out /tmp/gpu-check --report $OUT --budget 540
+      && python3 tools/gpu_check.py --out /tmp/gpu-check --report $OUT --budget 500
 
 ``/tmp/site`` comes first on the path, so each carried package (at the lock's version) is the one
 imported; the rest come from the image at its versions, which each build's provenance records.
@@ -57,6 +58,13 @@ NEVER = frozenset({"torch", "torchvision", "triton", "torchcodec", "numpy"})
 #: session saw it", 2026-11): a package whose image version falls outside a range that cachekit or a
 #: carried package declares is carried too (transformers 5.17 is outside ``<5.6``; the carried
 #: transformers 5.5.4 then needs ``tokenizers<=0.23.0``, which the image's 0.23.2 is not).
+#: Carried although the image has them, at versions not known here: the lock's version is the one
+#: cachekit was tested with against the carried packages that depend on it.
+CARRY_ALWAYS = {
+    "fsspec": "datasets 4.8.5 (carried) declares fsspec<=2026.2.0; the image's version is not known",
+    "peft": "runs LoRA on the carried transformers 5.5.4; the image's version is not known",
+}
+
 DEVICE_VERSIONS = {
     "accelerate": "1.15.0", "huggingface-hub": "1.33.0", "numpy": "2.5.2", "safetensors": "0.8.0",
     "sentencepiece": "0.2.2", "tokenizers": "0.23.2", "torch": "2.11.0", "torchvision": "0.26.0",
@@ -134,14 +142,18 @@ def closure(roots: tuple[str, ...] = ROOTS) -> dict[str, dict[str, str]]:
 def needed(
     tree: dict[str, dict[str, str]], image: frozenset[str] = DEVICE_IMAGE, versions: dict[str, str] = DEVICE_VERSIONS
 ) -> dict[str, str]:
-    """The names of ``tree`` the device must be sent, with why: those the image lacks, and those whose
-    image version (where :data:`DEVICE_VERSIONS` knows it) is outside a range declared for them."""
+    """The names of ``tree`` the device must be sent, with why: those the image lacks, :data:`CARRY_ALWAYS`,
+    and those whose image version (where :data:`DEVICE_VERSIONS` knows it) is outside a range declared
+    for them."""
     out = {}
     for name, wants in sorted(tree.items()):
         if name in NEVER:
             continue
         if name not in image:
             out[name] = "not in the image"
+            continue
+        if name in CARRY_ALWAYS:
+            out[name] = CARRY_ALWAYS[name]
             continue
         have = versions.get(name)
         bad = [f"{parent} wants {spec}" for parent, spec in sorted(wants.items())
