@@ -120,3 +120,17 @@ def test_device_wheels_decision_rules() -> None:
     assert dw.needed(tree, image, versions) == {
         "a": "not in the image", "c": "the image's 2.0: a wants >=3", "peft": dw.CARRY_ALWAYS["peft"]}
     assert dw.canonical("Foo_Bar.baz") == "foo-bar-baz"
+
+
+def test_device_wheels_use_image() -> None:
+    """``--use-image`` leaves a package to the image (room under the 64 MiB); one the image lacks is refused."""
+    cmd = [sys.executable, str(TOOLS / "device_wheels.py"), "--list"]
+    full = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True).stdout
+    lean = subprocess.run([*cmd, "--use-image", "transformers,Tokenizers"], capture_output=True, text=True,
+                          timeout=120, check=True).stdout
+    def names(listing: str) -> set[str]:
+        return {line.split("==")[0] for line in listing.splitlines()}
+
+    assert names(full) - names(lean) == {"transformers", "tokenizers"}
+    bad = subprocess.run([*cmd, "--use-image", "zarr"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.strip() == "device_wheels: --use-image: not in the image: zarr"

@@ -177,12 +177,20 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=str(REPO / ".whl"), help="wheel directory, emptied first (default .whl/)")
     p.add_argument("--list", action="store_true", help="print what would be fetched and why, download nothing")
+    p.add_argument("--use-image", default="", metavar="NAME[,NAME]",
+                   help="take these from the image even where their version is outside a declared range (room "
+                        "under the 64 MiB: transformers,tokenizers saves 13 MiB; the suite passes on the image's)")
     p.add_argument("--limit-mib", type=float, default=62.0,
                    help="refuse to leave more than this in --out (default 62: the device tool's 64 MiB less the tree)")
     a = p.parse_args()
 
     tree = closure()
-    why = needed(tree)
+    use_image = {canonical(n) for n in a.use_image.split(",") if n}
+    unknown = sorted(use_image - DEVICE_IMAGE)
+    if unknown:
+        print(f"device_wheels: --use-image: not in the image: {', '.join(unknown)}", file=sys.stderr)
+        return 2
+    why = {n: reason for n, reason in needed(tree).items() if n not in use_image}
     names = sorted(why)
     pins = lock_pins()
     missing = [n for n in names if n not in pins]
