@@ -399,6 +399,9 @@ STEPS: dict[str, Callable[[argparse.Namespace, Path, Path, Deadline], tuple[bool
     "latency": latency_step,
     "toy": toy_step,
 }
+#: How much of the log ``--report`` copies (its end).
+REPORT_LOG_BYTES = 8 << 20
+
 #: Steps that build from the toy dataset (the others make their own inputs; prune borrows it when it exists).
 NEEDS_TOY = frozenset({"oft7b", "toy"})
 
@@ -414,7 +417,8 @@ def main() -> int:
     cuda = torch.cuda.is_available()
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="work directory (removed first if it exists)")
-    p.add_argument("--report", help="also write summary.json and log.txt here after every step (e.g. $OUT)")
+    p.add_argument("--report",
+                   help="also write summary.json and log.txt (its last 8 MiB) here after every step (e.g. $OUT)")
     p.add_argument("--steps", default="oft7b,recover,prune,latency,toy",
                    help=f"steps to run, in this order (default all: {','.join(STEPS)})")
     p.add_argument("--budget", type=float, help="seconds for the whole run; steps past it are stopped (default: none)")
@@ -464,7 +468,9 @@ def main() -> int:
         if a.report:
             Path(a.report).mkdir(parents=True, exist_ok=True)
             (Path(a.report) / "summary.json").write_text(text)
-            shutil.copyfile(log, Path(a.report) / "log.txt")
+            with open(log, "rb") as src:  # the log's last 8 MiB: the device tool returns files of 16 MiB at most
+                src.seek(max(0, log.stat().st_size - REPORT_LOG_BYTES))
+                (Path(a.report) / "log.txt").write_bytes(src.read())
 
     t0 = time.monotonic()
     ok = True
