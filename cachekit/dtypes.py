@@ -31,9 +31,14 @@ def numpy_dtype(name: str) -> np.dtype:
 
 
 def to_torch(array: np.ndarray) -> torch.Tensor:
-    """A numpy array as a torch tensor without a copy; bfloat16 becomes ``torch.bfloat16`` bit for bit."""
+    """A numpy array as a torch tensor the caller may write, bfloat16 as ``torch.bfloat16`` bit for bit:
+    shared when the array is writable (a local cache's copy-on-write mapping, where writes never reach
+    the file), copied when it is read-only (bytes a remote store returned: torch has no read-only
+    tensors, and a write there would land in memory that is not the caller's)."""
     import torch
 
+    if not array.flags.writeable:
+        array = array.copy()
     if array.dtype == _BF16:
         return torch.from_numpy(np.ascontiguousarray(array).view(np.uint16)).view(torch.bfloat16)
     return torch.from_numpy(array)

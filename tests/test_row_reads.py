@@ -186,6 +186,27 @@ def test_iter_shards_is_every_shard_in_order(cache, url: bool) -> None:
     assert list(CacheReader(location).iter_shards(shards=[])) == []
 
 
+@pytest.mark.parametrize("url", [False, True], ids=["path", "file-url"])
+def test_torch_reads_are_the_callers_to_write(cache, url: bool) -> None:
+    """``torch=True`` tensors can be written (a local mapping's copy-on-write pages, a remote read's copy),
+    without a warning, and a write reaches neither the cache nor the next read."""
+    import warnings
+
+    import torch
+
+    path, data = cache
+    reader = CacheReader(f"file://{path}" if url else str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch warns when it is handed a read-only array
+        t = reader.read_shard(1, ["inputs/image", "teacher/hidden"], torch=True)
+        t["inputs/image"] += 1
+        t["teacher/hidden"].zero_()
+    again = reader.read_shard(1, ["inputs/image", "teacher/hidden"])
+    assert np.array_equal(again["inputs/image"], data["inputs/image"][S:2 * S])
+    assert np.array_equal(as_bytes(again["teacher/hidden"]), as_bytes(data["teacher/hidden"][S:2 * S]))
+    assert isinstance(t["inputs/image"], torch.Tensor)
+
+
 def test_iter_shards_delivers_the_shards_before_a_damaged_one(tmp_path: Path) -> None:
     """A damaged row is raised when its shard is asked for (the one read ahead is not raised early); a
     shard out of range fails before anything is read."""
