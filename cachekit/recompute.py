@@ -14,7 +14,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from .determinism import deterministic
 from .dtypes import numpy_dtype, to_numpy
@@ -115,13 +114,11 @@ def recompute(location: str, teacher: str, *, shards: int | None = None, seed: i
         acc = {n: ArrayResult(n, 0, 0, 0, 0.0) for n in targets}
         for s in picked:
             start, stop = reader.shard_range(s)
-            cached_in = reader.read_shard(s, inputs)
+            cached_in = reader.read_shard(s, inputs, torch=True)  # tensors the teacher may write (remote: copies)
             cached_out = reader.read_shard(s, targets)
             for b in range(0, stop - start, batch_size):
                 sl = slice(b, min(b + batch_size, stop - start))
-                # C-contiguous and writable, copied only where not (a remote store's rows are read-only bytes)
-                batch = {k: torch.from_numpy(np.require(v[sl], requirements=("C", "W"))) for k, v in cached_in.items()}
-                out = model.forward(batch)
+                out = model.forward({k: v[sl] for k, v in cached_in.items()})
                 for n in targets:
                     got, want = to_numpy(out[n]), cached_out[n][sl]
                     if got.shape != want.shape or got.dtype != want.dtype:
